@@ -1,0 +1,1 @@
+"""Learner service: assembles batches, runs the surrogate update, broadcasts weights over Zenoh."""

@@ -1,0 +1,250 @@
+"""The learner's algorithm, independent of where the chunks come from.
+
+Per update (SPEC.md): normalise each chunk's raw observations with the normaliser state its
+policy version was shipped with (so the first minibatch has ratio == 1 and KL == 0), scale
+rewards by the running std of the discounted return, GAE per env stream, normalise advantages
+over the whole batch, run E x M minibatch steps with the selected surrogate, measure the
+diagnostics with the final parameters, adapt ppo-penalty's beta, then fold the batch's raw
+observations into the normaliser that ships with the next version.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from trulyppo.chunk import Chunk, WeightsMessage
+from trulyppo.config import TrainConfig
+from trulyppo.envs import probe_env
+from trulyppo.gae import gae, normalize_advantages
+from trulyppo.normalize import RewardScaler, RunningMeanStd, normalize_obs
+from trulyppo.policy import ActorCritic, PolicySpec
+from trulyppo.surrogates import make_surrogate
+from trulyppo.update import Batch, UpdateSettings, UpdateStats, make_updater
+
+#: the minibatch-order generator's stream, apart from the envs' seeds
+_MINIBATCH_STREAM = 0x5EED
+
+
+def policy_spec(cfg: TrainConfig) -> PolicySpec:
+    info = probe_env(cfg.env_id)
+    return PolicySpec(
+        info.obs_dim, info.action_kind, info.act_dim, tuple(cfg.hidden), cfg.init_log_std
+    )
+
+
+class Learner:
+    """Owns the networks, optimiser, normalisers, surrogate and counters of one run."""
+
+    def __init__(self, cfg: TrainConfig, run_id: str):
+        self.cfg = cfg
+        self.run_id = run_id
+        self.spec = policy_spec(cfg)
+        dtype = torch.float32 if cfg.dtype == "float32" else torch.float64
+        self.model = ActorCritic(self.spec, seed=cfg.seed, dtype=dtype)
+        self.settings = UpdateSettings(
+            epochs=cfg.epochs,
+            minibatches=cfg.minibatches,
+            lr=cfg.lr,
+            adam_eps=cfg.adam_eps,
+            max_grad_norm=cfg.max_grad_norm,
+            vf_coef=cfg.vf_coef,
+            ent_coef=cfg.ent_coef,
+            value_clip=cfg.value_clip,
+        )
+        self.updater = make_updater(cfg.engine, self.model, self.settings)
+        self.surrogate = make_surrogate(cfg.surrogate, **cfg.surrogate_params)
+        self.obs_rms = RunningMeanStd((self.spec.obs_dim,))
+        self.reward_scaler = RewardScaler(cfg.gamma)
+        self.rng = np.random.default_rng([cfg.seed, _MINIBATCH_STREAM])
+        self.version = 0
+        self.env_steps = 0
+        self.updates = 0
+        self.episodes = 0
+        self.recent_returns: deque[float] = deque(maxlen=10)
+        # normaliser state each recent policy version was shipped with (async chunks lag)
+        self.norm_history: dict[int, dict[str, np.ndarray]] = {0: self.obs_rms.state()}
+
+    # --- what actors get ---------------------------------------------------------------------
+    def weights_message(self) -> WeightsMessage:
+        return WeightsMessage(
+            run_id=self.run_id,
+            policy_version=self.version,
+            state=self.model.numpy_state(),
+            obs_norm=self.norm_history[self.version],
+            surrogate=self.surrogate.name,
+            surrogate_params=dict(self.surrogate.params),
+            mode=self.cfg.mode,
+        )
+
+    def recent_mean(self) -> float:
+        """Mean return of the last 10 finished episodes (NaN before the first)."""
+        return float(np.mean(self.recent_returns)) if self.recent_returns else math.nan
+
+    # --- one update --------------------------------------------------------------------------
+    def _anneal(self) -> None:
+        frac = 1.0 - self.env_steps / self.cfg.total_steps
+        frac = max(frac, 1e-8)
+        if self.cfg.anneal_clip:
+            self.surrogate.set_anneal(frac)
+        if self.cfg.anneal_lr:
+            lr = self.cfg.lr * frac
+            if hasattr(self.updater, "adam"):
+                self.updater.adam.lr = lr
+            else:
+                for g in self.updater.opt.param_groups:
+                    g["lr"] = lr
+
+    def make_batch(self, chunks: Sequence[Chunk]) -> tuple[Batch, list[tuple[int, float, int]]]:
+        """Chunks -> one flat Batch, plus the finished episodes as (env_steps, return, length)."""
+        cfg = self.cfg
+        chunks = sorted(chunks, key=lambda c: int(c.env_ids.min()))
+        total_envs = sum(c.num_envs for c in chunks)
+        parts: dict[str, list[np.ndarray]] = {
+            k: [] for k in ("obs", "act", "logp", "dist", "val", "ret", "adv")
+        }
+        episodes: list[tuple[int, float, int]] = []
+        for c in chunks:
+            T, V = c.num_steps, c.num_envs
+            norm = self.norm_history[c.policy_version]
+            obs = normalize_obs(c.obs, norm) if cfg.normalize_obs else c.obs
+            dones = c.terminated | c.truncated
+            rewards = (
+                self.reward_scaler.scale(c.rewards, dones, c.env_ids)
+                if cfg.normalize_reward
+                else c.rewards
+            )
+            final_values = np.zeros((T, V))
+            final_values.reshape(-1)[c.final_index] = c.final_values
+            adv, ret = gae(
+                rewards,
+                c.values,
+                c.terminated,
+                c.truncated,
+                final_values,
+                c.bootstrap_values,
+                cfg.gamma,
+                cfg.gae_lambda,
+            )
+            parts["obs"].append(obs.reshape(T * V, -1))
+            parts["act"].append(c.actions.reshape(T * V, *c.actions.shape[2:]))
+            parts["logp"].append(c.logp.reshape(-1))
+            parts["dist"].append(c.dist_params.reshape(T * V, -1))
+            parts["val"].append(c.values.reshape(-1))
+            parts["ret"].append(ret.reshape(-1))
+            parts["adv"].append(adv.reshape(-1))
+            for r, n, t in zip(c.episode_returns, c.episode_lengths, c.episode_end_t, strict=True):
+                episodes.append((self.env_steps + (int(t) + 1) * total_envs, float(r), int(n)))
+        adv = np.concatenate(parts["adv"])
+        batch = Batch(
+            obs=np.concatenate(parts["obs"]),
+            actions=np.concatenate(parts["act"]),
+            logp_old=np.concatenate(parts["logp"]),
+            dist_old=np.concatenate(parts["dist"]),
+            values_old=np.concatenate(parts["val"]),
+            returns=np.concatenate(parts["ret"]),
+            adv=normalize_advantages(adv),
+        )
+        episodes.sort()
+        return batch, episodes
+
+    def train_on(
+        self, chunks: Sequence[Chunk]
+    ) -> tuple[UpdateStats, dict[str, Any], list[tuple[int, float, int]]]:
+        """One update on these chunks; returns the stats, the updates.jsonl fields, episodes."""
+        if not chunks:
+            raise ValueError("train_on needs at least one chunk")
+        self._anneal()
+        batch, episodes = self.make_batch(chunks)
+        lags = np.array([self.version - c.policy_version for c in chunks], np.float64)
+        t0 = time.perf_counter()
+        stats = self.updater.update(batch, self.surrogate, self.rng)
+        update_seconds = time.perf_counter() - t0
+        self.surrogate.after_update(stats.kl_mean)
+        if self.cfg.normalize_obs:
+            for c in chunks:
+                self.obs_rms.update(c.obs.reshape(-1, self.spec.obs_dim))
+        self.version += 1
+        self.norm_history[self.version] = self.obs_rms.state()
+        for v in [v for v in self.norm_history if v < self.version - self.cfg.max_policy_lag - 1]:
+            del self.norm_history[v]
+        self.env_steps += sum(c.env_steps for c in chunks)
+        self.updates += 1
+        self.episodes += len(episodes)
+        self.recent_returns.extend(r for _, r, _ in episodes)
+        rec: dict[str, Any] = {
+            "update": self.updates,
+            "env_steps": self.env_steps,
+            **stats.record(),
+            "episode_return_mean": self.recent_mean(),
+            "episodes": self.episodes,
+            "policy_version": self.version,
+            "policy_lag_max": float(lags.max()),
+            "policy_lag_mean": float(lags.mean()),
+            "update_seconds": update_seconds,
+        }
+        params = self.surrogate.params
+        if self.surrogate.name == "ppo-penalty":
+            rec["beta"] = float(params["beta"])
+        return stats, rec, episodes
+
+    # --- checkpoint state --------------------------------------------------------------------
+    def state(self) -> dict[str, Any]:
+        return {
+            "format": "trulyppo-checkpoint/1",
+            "config": self.cfg.to_dict(),
+            "run_id": self.run_id,
+            "weights": self.model.numpy_state(),
+            "optimizer": self.updater.optimizer_state(),
+            "obs_rms": self.obs_rms.state(),
+            "norm_history": {str(k): v for k, v in self.norm_history.items()},
+            "reward_scaler": self.reward_scaler.state(),
+            "surrogate": self.surrogate.state(),
+            "policy_version": self.version,
+            "env_steps": self.env_steps,
+            "updates": self.updates,
+            "episodes": self.episodes,
+            "recent_returns": list(self.recent_returns),
+            "rng": _rng_state_to_plain(self.rng),
+        }
+
+    def load_state(self, st: Mapping[str, Any]) -> None:
+        self.model.load_numpy_state(st["weights"])
+        self.updater.load_optimizer_state(st["optimizer"])
+        self.obs_rms.load_state(st["obs_rms"])
+        self.norm_history = {int(k): dict(v) for k, v in st["norm_history"].items()}
+        self.reward_scaler.load_state(st["reward_scaler"])
+        self.surrogate.load_state(dict(st["surrogate"]))
+        self.version = int(st["policy_version"])
+        self.env_steps = int(st["env_steps"])
+        self.updates = int(st["updates"])
+        self.episodes = int(st["episodes"])
+        self.recent_returns = deque((float(x) for x in st["recent_returns"]), maxlen=10)
+        self.rng.bit_generator.state = _rng_state_from_plain(st["rng"])
+
+
+def _rng_state_to_plain(rng: np.random.Generator) -> dict[str, Any]:
+    s = rng.bit_generator.state
+    # PCG64 state ints exceed 64 bits: store them as decimal strings
+    return {
+        "bit_generator": s["bit_generator"],
+        "state": str(s["state"]["state"]),
+        "inc": str(s["state"]["inc"]),
+        "has_uint32": int(s["has_uint32"]),
+        "uinteger": int(s["uinteger"]),
+    }
+
+
+def _rng_state_from_plain(d: Mapping[str, Any]) -> dict[str, Any]:
+    return {
+        "bit_generator": d["bit_generator"],
+        "state": {"state": int(d["state"]), "inc": int(d["inc"])},
+        "has_uint32": int(d["has_uint32"]),
+        "uinteger": int(d["uinteger"]),
+    }

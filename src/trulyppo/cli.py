@@ -1,0 +1,307 @@
+"""``trulyppo`` command line: train, eval, actor, plot.
+
+This module is the composition root: the only place that knows both services
+(``trulyppo_learner`` and ``trulyppo_actor``); the services import the shared library only.
+Every TrainConfig field has a flag (``--field-name``, help = the field's doc); the surrogate
+parameters have their own (``--epsilon --alpha --delta --beta --kl-target``).
+Bad input exits non-zero with one line on stderr, never a traceback.
+"""
+
+from __future__ import annotations
+
+import os
+
+# One BLAS/OpenMP thread per process, before numpy/torch load: the matrices are tiny and the
+# actors and the learner share 2 cores (oversubscription costs more than it gives).
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import logging  # noqa: E402
+import re  # noqa: E402
+import secrets  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Sequence  # noqa: E402
+from dataclasses import fields  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any, NoReturn  # noqa: E402
+
+PROG = "trulyppo"
+EXIT_USAGE = 2
+EXIT_FAILURE = 1
+SURROGATE_FLAGS = ("epsilon", "alpha", "delta", "beta", "kl_target")
+#: flags whose name differs from the field name
+FLAG_NAMES = {"env_id": "--env"}
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line: ``trulyppo: error: ...``."""
+
+    def error(self, message: str) -> NoReturn:
+        sys.stderr.write(f"{PROG}: error: {message}\n")
+        raise SystemExit(EXIT_USAGE)
+
+
+def _add_config_flags(p: argparse.ArgumentParser) -> None:
+    from trulyppo.config import TrainConfig
+
+    g = p.add_argument_group("training configuration (defaults: the paper's preset)")
+    for f in fields(TrainConfig):
+        if f.name == "surrogate_params":
+            continue
+        flag = FLAG_NAMES.get(f.name, "--" + f.name.replace("_", "-"))
+        doc = f.metadata.get("doc", "")
+        kw: dict[str, Any] = {"dest": f.name, "default": None, "help": doc}
+        if f.type == "bool":
+            kw["action"] = argparse.BooleanOptionalAction
+        elif f.type == "int":
+            kw["type"] = int
+        elif f.type == "float":
+            kw["type"] = float
+        elif f.name == "hidden":
+            kw["type"] = _int_list
+            kw["help"] = doc + " (comma-separated, e.g. 64,64)"
+        else:
+            kw["type"] = str
+        g.add_argument(flag, **kw)
+    s = p.add_argument_group("surrogate parameters (unset: the surrogate's preset value)")
+    for name in SURROGATE_FLAGS:
+        s.add_argument(
+            "--" + name.replace("_", "-"),
+            dest="sp_" + name,
+            type=float,
+            default=None,
+            help=f"surrogate parameter {name}",
+        )
+
+
+def _int_list(s: str) -> tuple[int, ...]:
+    try:
+        out = tuple(int(x) for x in s.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}") from None
+    if not out:
+        raise argparse.ArgumentTypeError("expected at least one layer size")
+    return out
+
+
+def _add_transport_flags(p: argparse.ArgumentParser, learner: bool) -> None:
+    g = p.add_argument_group("transport (Zenoh) and cluster")
+    if learner:
+        g.add_argument(
+            "--zenoh-listen",
+            action="append",
+            default=None,
+            help="endpoint the learner listens on (default tcp/127.0.0.1:7447); repeatable",
+        )
+        g.add_argument(
+            "--ray-address",
+            default=None,
+            help="join this Ray cluster (default: start a local Ray runtime)",
+        )
+        g.add_argument(
+            "--metrics-port",
+            type=int,
+            default=9464,
+            help="Prometheus /metrics port on the learner (0 disables)",
+        )
+        g.add_argument("--metrics-host", default="127.0.0.1", help="address /metrics binds to")
+        g.add_argument(
+            "--actor-timeout",
+            type=float,
+            default=60.0,
+            help="seconds without chunks before the learner reports the actors silent",
+        )
+        g.add_argument(
+            "--max-message-mb",
+            type=float,
+            default=16.0,
+            help="largest accepted Zenoh message (MiB)",
+        )
+    g.add_argument(
+        "--zenoh-connect",
+        action="append",
+        default=None,
+        help="Zenoh endpoint (router or learner) to connect to; repeatable",
+    )
+    g.add_argument("--zenoh-config", default=None, help="a full Zenoh JSON5 config file")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = OneLineParser(
+        prog=PROG,
+        description="Truly PPO and the surrogates it compares, "
+        "as a distributed actor-learner service.",
+    )
+    p.add_argument(
+        "--log-level",
+        default="INFO",
+        choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+        help="logging level",
+    )
+    sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
+
+    t = sub.add_parser("train", help="train a policy (learner + actors)")
+    t.add_argument("--config", type=Path, default=None, help="YAML config file (flags override)")
+    t.add_argument(
+        "--run-dir", type=Path, default=None, help="output directory (default runs/RUN_ID)"
+    )
+    t.add_argument("--run-id", default=None, help="name of the run (default: generated)")
+    t.add_argument(
+        "--resume",
+        type=Path,
+        default=None,
+        metavar="RUN_DIR",
+        help="continue the killed run in RUN_DIR from its latest checkpoint",
+    )
+    t.add_argument("--no-progress", action="store_true", help="plain log lines, no progress bar")
+    _add_config_flags(t)
+    _add_transport_flags(t, learner=True)
+
+    e = sub.add_parser("eval", help="evaluate a trained policy (deterministic, mean action)")
+    e.add_argument("--run-dir", type=Path, required=True, help="run directory with checkpoints")
+    e.add_argument("--episodes", type=int, default=10, help="episodes to run")
+    e.add_argument("--seed", type=int, default=10_000, help="seed of the evaluation env")
+
+    pl = sub.add_parser("plot", help="the paper's figure set from run directories")
+    pl.add_argument("run_dirs", nargs="+", type=Path, metavar="RUN_DIR")
+    pl.add_argument("--out", type=Path, required=True, help="output PNG")
+
+    a = sub.add_parser("actor", help="run one actor as a plain process that joins a learner")
+    a.add_argument("--run-id", required=True, help="run id of the learner to join")
+    a.add_argument("--actor-id", default=None, help="actor name (default: ext-<random>)")
+    a.add_argument(
+        "--env", dest="env_id", default=None, help="environment id (default: the learner's)"
+    )
+    a.add_argument("--envs", type=int, default=1, help="environments stepped by this actor")
+    a.add_argument(
+        "--env-index",
+        type=int,
+        default=None,
+        help="first global env index (default: random high index, own seeds)",
+    )
+    a.add_argument("--seed", type=int, default=0, help="base seed")
+    a.add_argument(
+        "--steps-per-env", type=int, default=None, help="chunk length (default: learner's)"
+    )
+    a.add_argument(
+        "--max-chunks", type=int, default=0, help="stop after this many chunks (0: run on)"
+    )
+    _add_transport_flags(a, learner=False)
+    return p
+
+
+def _fail(msg: str, code: int = EXIT_USAGE) -> NoReturn:
+    sys.stderr.write(f"{PROG}: error: {msg}\n")
+    raise SystemExit(code)
+
+
+def _default_run_id(env_id: str, surrogate: str) -> str:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    base = re.sub(r"[^A-Za-z0-9_.-]", "_", f"{env_id}-{surrogate}")
+    return f"{base}-{stamp}-{secrets.token_hex(2)}"
+
+
+def config_from_args(args: argparse.Namespace) -> Any:
+    from trulyppo.config import TrainConfig, build_config
+
+    overrides: dict[str, Any] = {}
+    for f in fields(TrainConfig):
+        v = getattr(args, f.name, None)
+        if f.name != "surrogate_params" and v is not None:
+            overrides[f.name] = v
+    sp = {
+        n: getattr(args, "sp_" + n) for n in SURROGATE_FLAGS if getattr(args, "sp_" + n) is not None
+    }
+    if sp:
+        overrides["surrogate_params"] = sp
+    return build_config(overrides, args.config)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from trulyppo.checkpoint import load_latest
+    from trulyppo.config import TrainConfig
+    from trulyppo_learner.run import InProcessRuntime, train
+
+    if args.resume is not None:
+        run_dir = args.resume
+        _, st = load_latest(run_dir)
+        cfg = TrainConfig.from_mapping({**st["config"], "hidden": tuple(st["config"]["hidden"])})
+        run_id = str(st["run_id"])
+    else:
+        cfg = config_from_args(args)
+        run_id = args.run_id or _default_run_id(cfg.env_id, cfg.surrogate)
+        run_dir = args.run_dir or Path("runs") / run_id
+    if not re.fullmatch(r"[A-Za-z0-9_.-]{1,128}", run_id):
+        _fail(f"run id {run_id!r} must be 1-128 characters of [A-Za-z0-9_.-]")
+    if cfg.runtime == "inprocess":
+        if cfg.mode != "sync":
+            _fail("--mode async needs --runtime ray (in-process collection is sequential)")
+        runtime: Any = InProcessRuntime(cfg, run_id)
+    else:
+        from trulyppo_actor.actor import RolloutActor
+        from trulyppo_learner.distributed import DistributedRuntime, runtime_options_from_args
+
+        runtime = DistributedRuntime(cfg, run_id, RolloutActor, runtime_options_from_args(args))
+    learner = train(
+        cfg, run_dir, run_id, runtime, resume=args.resume is not None, progress=not args.no_progress
+    )
+    print(
+        f"run {run_id}: {learner.updates} updates, {learner.env_steps} env steps, "
+        f"last mean return {learner.recent_mean():.1f}; outputs in {run_dir}"
+    )
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from trulyppo.evaluate import evaluate
+
+    if args.episodes <= 0:
+        _fail("--episodes must be > 0")
+    res = evaluate(args.run_dir, args.episodes, args.seed)
+    print(
+        f"{res.env_id}: return {res.mean:.2f} +- {res.std:.2f} over {len(res.returns)} "
+        f"episodes (policy version {res.policy_version}, deterministic)"
+    )
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from trulyppo.plot import plot_runs
+
+    info = plot_runs(args.run_dirs, args.out)
+    print(
+        f"wrote {args.out} ({info.size_px[0]}x{info.size_px[1]}, {len(info.panel_titles)} panels, "
+        f"surrogates: {', '.join(info.surrogates)})"
+    )
+    return 0
+
+
+def cmd_actor(args: argparse.Namespace) -> int:
+    from trulyppo_actor.standalone import run_standalone
+
+    return run_standalone(args)
+
+
+COMMANDS = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot, "actor": cmd_actor}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    from trulyppo.errors import USER_ERRORS
+
+    try:
+        return COMMANDS[args.command](args)
+    except USER_ERRORS as e:
+        _fail(str(e).splitlines()[0] if str(e) else type(e).__name__)
+    except KeyboardInterrupt:
+        sys.stderr.write(f"{PROG}: interrupted\n")
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

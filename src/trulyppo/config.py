@@ -1,0 +1,307 @@
+"""Typed training configuration with the paper's presets (SPEC.md).
+
+One flat frozen dataclass; every field has a one-line doc (``metadata["doc"]``), which is also
+its ``--flag`` help text. Values are validated at construction. Precedence when building a
+config: preset (by env and surrogate) < YAML file (``--config``) < command-line flags.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import MISSING, asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from trulyppo.surrogates import DEFAULTS as SURROGATE_DEFAULTS
+from trulyppo.surrogates import SURROGATES, make_surrogate
+
+PRESETS = ("auto", "mujoco", "discrete")
+RUNTIMES = ("ray", "inprocess")
+MODES = ("sync", "async")
+ENGINES = ("fast", "autograd")
+DTYPES = ("float32", "float64")
+
+
+class ConfigError(ValueError):
+    """A configuration value is invalid; the message says which and why."""
+
+
+def _f(default: Any, doc: str, **kw: Any) -> Any:
+    if isinstance(default, dict | list | tuple) and not isinstance(default, tuple):
+        return field(default_factory=lambda: type(default)(default), metadata={"doc": doc, **kw})
+    return field(default=default, metadata={"doc": doc, **kw})
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run needs; written to ``RUN_DIR/config.yaml``."""
+
+    # --- what to train -----------------------------------------------------------------------
+    env_id: str = _f("Hopper-v5", "Gymnasium environment id (Box or Discrete actions)")
+    surrogate: str = _f("truly-ppo", "surrogate objective, one of trulyppo.surrogates.SURROGATES")
+    surrogate_params: dict[str, float] = _f(
+        {},
+        "surrogate parameters (epsilon, alpha, delta, beta, kl_target); unset ones take the preset",
+    )
+    preset: str = _f("auto", "hyperparameter preset: auto (by action space), mujoco or discrete")
+    total_steps: int = _f(1_000_000, "environment steps to train for")
+    seed: int = _f(0, "seed of envs (seed + global env index), networks and minibatch order")
+    # --- batch layout ------------------------------------------------------------------------
+    actors: int = _f(
+        2, "actor processes (in-process: collectors); total envs = actors x envs_per_actor"
+    )
+    envs_per_actor: int = _f(1, "environments stepped in lock-step by each actor")
+    steps_per_env: int = _f(1024, "steps per env per chunk; batch = actors x envs_per_actor x this")
+    # --- optimisation ------------------------------------------------------------------------
+    epochs: int = _f(10, "passes over each batch")
+    minibatches: int = _f(32, "minibatches per epoch")
+    lr: float = _f(3e-4, "Adam learning rate")
+    anneal_lr: bool = _f(False, "anneal the learning rate linearly to 0")
+    anneal_clip: bool = _f(False, "anneal epsilon and delta linearly to 0 (the Atari setting)")
+    adam_eps: float = _f(1e-5, "Adam epsilon")
+    max_grad_norm: float = _f(0.5, "global gradient-norm clip over policy and value parameters")
+    vf_coef: float = _f(0.5, "weight of the clipped value loss")
+    ent_coef: float = _f(0.0, "weight of the entropy bonus")
+    value_clip: float = _f(0.2, "PPO2 value-loss clip range")
+    gamma: float = _f(0.99, "discount factor")
+    gae_lambda: float = _f(0.95, "GAE lambda")
+    # --- networks and normalisation ----------------------------------------------------------
+    hidden: tuple[int, ...] = _f((64, 64), "hidden layer sizes of the policy and the value MLP")
+    init_log_std: float = _f(0.0, "initial log-std of the Gaussian policy")
+    normalize_obs: bool = _f(True, "running mean/std observation normalisation, clipped to +-10")
+    normalize_reward: bool = _f(True, "scale rewards by the running std of the discounted return")
+    engine: str = _f("fast", "update engine: fast (hand-written backward) or autograd (reference)")
+    dtype: str = _f("float32", "floating-point type of the networks and the update")
+    # --- runtime -----------------------------------------------------------------------------
+    runtime: str = _f("ray", "ray (actors in Ray processes, Zenoh transport) or inprocess")
+    mode: str = _f("sync", "sync (paper-faithful, on-policy) or async (actors never wait)")
+    max_policy_lag: int = _f(1, "async: drop chunks more than this many versions old")
+    checkpoint_every: int = _f(10, "updates between checkpoints (0: only the final one)")
+    keep_checkpoints: int = _f(3, "checkpoints kept in RUN_DIR/checkpoints")
+
+    # ------------------------------------------------------------------------------------------
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.type in ("int", "float") and isinstance(v, bool):
+                raise ConfigError(f"{f.name} must be a number, got {v!r}")
+            if f.type == "float" and not (isinstance(v, int | float) and math.isfinite(v)):
+                raise ConfigError(f"{f.name} must be a finite number, got {v!r}")
+            if f.type == "int" and not isinstance(v, int):
+                raise ConfigError(f"{f.name} must be an integer, got {v!r}")
+            if f.type == "bool" and not isinstance(v, bool):
+                raise ConfigError(f"{f.name} must be true or false, got {v!r}")
+        if not isinstance(self.env_id, str) or not self.env_id:
+            raise ConfigError("env_id must be a non-empty string")
+        _choice("surrogate", self.surrogate, tuple(SURROGATES))
+        _choice("preset", self.preset, PRESETS)
+        _choice("runtime", self.runtime, RUNTIMES)
+        _choice("mode", self.mode, MODES)
+        _choice("engine", self.engine, ENGINES)
+        _choice("dtype", self.dtype, DTYPES)
+        try:
+            make_surrogate(self.surrogate, **self.surrogate_params)
+        except (ValueError, TypeError) as e:
+            raise ConfigError(str(e)) from None
+        positive = (
+            "total_steps",
+            "actors",
+            "envs_per_actor",
+            "steps_per_env",
+            "epochs",
+            "minibatches",
+            "lr",
+            "adam_eps",
+            "max_grad_norm",
+            "keep_checkpoints",
+        )
+        for name in positive:
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("vf_coef", "ent_coef", "value_clip", "max_policy_lag", "checkpoint_every"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("gamma", "gae_lambda"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ConfigError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.seed < 0:
+            raise ConfigError(f"seed must be >= 0, got {self.seed}")
+        if not self.hidden or any((not isinstance(h, int)) or h <= 0 for h in self.hidden):
+            raise ConfigError(f"hidden must be positive layer sizes, got {self.hidden}")
+        if self.batch_size < self.minibatches:
+            raise ConfigError(
+                f"batch of {self.batch_size} samples (actors x envs_per_actor x steps_per_env) "
+                f"cannot make {self.minibatches} minibatches"
+            )
+        if self.batch_size % self.minibatches:
+            raise ConfigError(
+                f"batch of {self.batch_size} samples is not divisible into {self.minibatches} "
+                "equal minibatches"
+            )
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def num_envs(self) -> int:
+        """Environments in all: actors x envs_per_actor."""
+        return self.actors * self.envs_per_actor
+
+    @property
+    def batch_size(self) -> int:
+        """Samples per update."""
+        return self.num_envs * self.steps_per_env
+
+    @property
+    def resolved_surrogate_params(self) -> dict[str, float]:
+        """The surrogate's parameters with its defaults filled in."""
+        return dict(make_surrogate(self.surrogate, **self.surrogate_params).params)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["hidden"] = list(self.hidden)
+        d["surrogate_params"] = self.resolved_surrogate_params
+        return d
+
+    def to_yaml(self, path: Path) -> None:
+        path.write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any]) -> TrainConfig:
+        """Build from a plain mapping (YAML); unknown keys are an error."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(f"unknown config keys {unknown}; valid keys: {sorted(known)}")
+        kw = dict(data)
+        if "hidden" in kw:
+            kw["hidden"] = tuple(kw["hidden"])
+        if "surrogate_params" in kw:
+            sp = kw["surrogate_params"] or {}
+            if not isinstance(sp, Mapping):
+                raise ConfigError("surrogate_params must be a mapping")
+            kw["surrogate_params"] = dict(sp)
+        try:
+            return cls(**kw)
+        except TypeError as e:
+            raise ConfigError(str(e)) from None
+
+
+def _choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ConfigError(f"{name} must be one of {', '.join(choices)}; got {value!r}")
+
+
+def field_docs() -> dict[str, str]:
+    """Field name -> one-line doc."""
+    return {f.name: f.metadata.get("doc", "") for f in fields(TrainConfig)}
+
+
+def field_defaults() -> dict[str, Any]:
+    out = {}
+    for f in fields(TrainConfig):
+        if f.default is not MISSING:
+            out[f.name] = f.default
+        elif f.default_factory is not MISSING:
+            out[f.name] = f.default_factory()
+    return out
+
+
+# --- presets ---------------------------------------------------------------------------------
+#: the paper's per-task MuJoCo overrides (SPEC.md): Humanoid batch and parameters, HalfCheetah std
+TASK_OVERRIDES: dict[str, dict[str, Any]] = {
+    "Humanoid": {
+        "envs_per_actor": 32,  # 2 actors x 32 envs = the paper's 64 envs
+        "steps_per_env": 1024,  # batch 65536
+        "minibatches": 64,  # minibatch 1024
+        "total_steps": 20_000_000,
+    },
+    "HalfCheetah": {"init_log_std": -1.34},
+}
+TASK_SURROGATE_OVERRIDES: dict[str, dict[str, dict[str, float]]] = {
+    "Humanoid": {
+        "ppo-rb": {"alpha": 0.02},
+        "tr-ppo": {"delta": 0.05},
+        "truly-ppo": {"delta": 0.05},
+    },
+}
+#: the paper's Atari setting, used for Discrete action spaces
+DISCRETE_PRESET: dict[str, Any] = {
+    "actors": 2,
+    "envs_per_actor": 4,  # 8 envs
+    "steps_per_env": 128,
+    "minibatches": 4,
+    "epochs": 4,
+    "lr": 2.5e-4,
+    "anneal_clip": True,
+    "ent_coef": 0.01,
+}
+DISCRETE_SURROGATE_OVERRIDES: dict[str, dict[str, float]] = {
+    "truly-ppo": {"delta": 0.0008, "alpha": 20.0},
+}
+
+
+def _task_family(env_id: str) -> str:
+    return env_id.split("/")[-1].split("-")[0]
+
+
+def preset_values(env_id: str, surrogate: str, preset: str, discrete: bool) -> dict[str, Any]:
+    """Field values of the preset for this env and surrogate (before YAML and flags)."""
+    kind = preset if preset != "auto" else ("discrete" if discrete else "mujoco")
+    values: dict[str, Any] = {}
+    params: dict[str, float] = dict(SURROGATE_DEFAULTS.get(surrogate, {}))
+    if kind == "discrete":
+        values.update(DISCRETE_PRESET)
+        params.update(DISCRETE_SURROGATE_OVERRIDES.get(surrogate, {}))
+    else:
+        fam = _task_family(env_id)
+        values.update(TASK_OVERRIDES.get(fam, {}))
+        params.update(TASK_SURROGATE_OVERRIDES.get(fam, {}).get(surrogate, {}))
+    values["surrogate_params"] = params
+    return values
+
+
+def build_config(
+    overrides: Mapping[str, Any],
+    yaml_path: Path | None = None,
+    discrete: bool | None = None,
+) -> TrainConfig:
+    """preset < YAML < overrides. ``discrete`` tells the preset the action space (None: probe)."""
+    data: dict[str, Any] = {}
+    if yaml_path is not None:
+        try:
+            loaded = yaml.safe_load(Path(yaml_path).read_text())
+        except OSError as e:
+            raise ConfigError(f"cannot read config file {yaml_path}: {e.strerror}") from None
+        except yaml.YAMLError as e:
+            raise ConfigError(f"config file {yaml_path} is not valid YAML: {e}") from None
+        if loaded is None:
+            loaded = {}
+        if not isinstance(loaded, Mapping):
+            raise ConfigError(f"config file {yaml_path} must hold a mapping of keys to values")
+        data.update(loaded)
+    # surrogate params merge key by key across the layers
+    sp: dict[str, float] = {}
+    for layer in (data, overrides):
+        sp.update(dict(layer.get("surrogate_params") or {}))
+    data.update({k: v for k, v in overrides.items() if k != "surrogate_params"})
+    defaults = field_defaults()
+    env_id = data.get("env_id", defaults["env_id"])
+    surrogate = data.get("surrogate", defaults["surrogate"])
+    preset = data.get("preset", defaults["preset"])
+    if discrete is None:
+        from trulyppo.envs import probe_env
+
+        discrete = probe_env(env_id).action_kind == "discrete"
+    base = preset_values(env_id, surrogate, preset, discrete)
+    # a param the surrogate doesn't take (YAML/flags) is still an error, from make_surrogate
+    base_params = base.pop("surrogate_params")
+    merged = {**base, **data}
+    merged["surrogate_params"] = {**base_params, **sp}
+    return TrainConfig.from_mapping(merged)
+
+
+def with_changes(cfg: TrainConfig, **changes: Any) -> TrainConfig:
+    """A validated copy with some fields replaced."""
+    return replace(cfg, **changes)

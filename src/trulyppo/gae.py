@@ -1,0 +1,45 @@
+"""Generalised advantage estimation that tells termination from truncation.
+
+On termination the next state's value is 0; on truncation (time limit) the step bootstraps from
+V(final observation), the value the actor recorded for the observation the env returned before
+its auto-reset; in both cases the lambda-chain is cut. The chunk's last step bootstraps from
+V(observation after the chunk).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def gae(
+    rewards: np.ndarray,
+    values: np.ndarray,
+    terminated: np.ndarray,
+    truncated: np.ndarray,
+    final_values: np.ndarray,
+    bootstrap_values: np.ndarray,
+    gamma: float,
+    lam: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Arrays [T, V] -> (advantages, returns); ``final_values`` is read only where truncated."""
+    T = rewards.shape[0]
+    values = np.asarray(values, np.float64)
+    next_values = np.empty_like(values)
+    next_values[:-1] = values[1:]
+    next_values[-1] = bootstrap_values
+    next_values = np.where(truncated, final_values, next_values)
+    next_values = np.where(terminated, 0.0, next_values)
+    done = np.logical_or(terminated, truncated)
+    delta = rewards + gamma * next_values - values
+    carry = gamma * lam * (1.0 - done)
+    adv = np.empty_like(values)
+    last = np.zeros(values.shape[1:], np.float64)
+    for t in range(T - 1, -1, -1):
+        last = delta[t] + carry[t] * last
+        adv[t] = last
+    return adv, adv + values
+
+
+def normalize_advantages(adv: np.ndarray, eps: float = 1e-8) -> np.ndarray:
+    """Whole-batch normalisation (SPEC.md: over the update batch, not per minibatch)."""
+    return (adv - adv.mean()) / (adv.std() + eps)

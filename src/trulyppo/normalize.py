@@ -1,0 +1,112 @@
+"""Running observation normaliser and reward scaler (SPEC.md "The rest of the update").
+
+State is plain numpy arrays so the learner can ship it to actors with the weights and write it
+into checkpoints. Statistics use the parallel (Chan et al.) update, as OpenAI baselines'
+``RunningMeanStd`` does, so a batch update equals feeding the samples one by one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+CLIP = 10.0
+EPS = 1e-8
+
+
+class RunningMeanStd:
+    """Running mean and (population) variance over the leading axis."""
+
+    def __init__(self, shape: tuple[int, ...] = (), epsilon: float = 1e-4):
+        self.mean = np.zeros(shape, np.float64)
+        self.var = np.ones(shape, np.float64)
+        # baselines starts the count at a small epsilon so the first batch dominates
+        self.count = float(epsilon)
+
+    def update(self, x: np.ndarray) -> None:
+        x = np.asarray(x, np.float64).reshape(-1, *self.mean.shape)
+        if x.shape[0] == 0:
+            return
+        b_mean = x.mean(axis=0)
+        b_var = x.var(axis=0)
+        b_count = x.shape[0]
+        delta = b_mean - self.mean
+        tot = self.count + b_count
+        self.mean = self.mean + delta * b_count / tot
+        m2 = self.var * self.count + b_var * b_count + delta**2 * self.count * b_count / tot
+        self.var = m2 / tot
+        self.count = tot
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {
+            "mean": self.mean.copy(),
+            "var": self.var.copy(),
+            "count": np.array(self.count, np.float64),
+        }
+
+    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
+        mean = np.asarray(state["mean"], np.float64)
+        var = np.asarray(state["var"], np.float64)
+        if mean.shape != self.mean.shape or var.shape != self.var.shape:
+            raise ValueError(f"normaliser state has shape {mean.shape}, expected {self.mean.shape}")
+        if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(var)) and np.all(var >= 0)):
+            raise ValueError("normaliser state must be finite with non-negative variance")
+        self.mean, self.var = mean.copy(), var.copy()
+        self.count = float(np.asarray(state["count"]))
+
+
+def normalize_obs(
+    obs: np.ndarray, state: Mapping[str, np.ndarray], clip: float = CLIP
+) -> np.ndarray:
+    """(obs - mean) / sqrt(var + eps), clipped to +-clip; elementwise, so batching never matters."""
+    out = (np.asarray(obs, np.float64) - state["mean"]) / np.sqrt(state["var"] + EPS)
+    return np.clip(out, -clip, clip, out=out)
+
+
+class RewardScaler:
+    """Scales rewards by the running std of the discounted return, per env stream.
+
+    Unlike the authors' baselines code, the discounted return is reset at episode end
+    (terminated or truncated), as SPEC.md asks.
+    """
+
+    def __init__(self, gamma: float, clip: float = CLIP):
+        self.gamma = gamma
+        self.clip = clip
+        self.rms = RunningMeanStd(())
+        #: discounted return so far of the running episode of each env stream (by global env id)
+        self.returns: dict[int, float] = {}
+
+    def scale(self, rewards: np.ndarray, dones: np.ndarray, env_ids: np.ndarray) -> np.ndarray:
+        """rewards/dones [T, V] of envs ``env_ids`` [V] -> scaled rewards; updates the stats."""
+        rewards = np.asarray(rewards, np.float64)
+        T = rewards.shape[0]
+        ret = np.array([self.returns.get(int(e), 0.0) for e in env_ids], np.float64)
+        seen = np.empty_like(rewards)
+        for t in range(T):
+            ret = ret * self.gamma + rewards[t]
+            seen[t] = ret
+            ret = np.where(dones[t], 0.0, ret)
+        for i, e in enumerate(env_ids):
+            self.returns[int(e)] = float(ret[i])
+        self.rms.update(seen.reshape(-1))
+        return np.clip(rewards / np.sqrt(self.rms.var + EPS), -self.clip, self.clip)
+
+    def forget(self, env_id: int) -> None:
+        """Drop an env stream's running return (its episode was cut, e.g. an actor restarted)."""
+        self.returns.pop(int(env_id), None)
+
+    def state(self) -> dict[str, np.ndarray]:
+        ids = np.array(sorted(self.returns), np.int64)
+        return {
+            **{f"rms_{k}": v for k, v in self.rms.state().items()},
+            "env_ids": ids,
+            "returns": np.array([self.returns[int(i)] for i in ids], np.float64),
+        }
+
+    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
+        self.rms.load_state({k[4:]: v for k, v in state.items() if k.startswith("rms_")})
+        ids = np.asarray(state["env_ids"], np.int64)
+        rets = np.asarray(state["returns"], np.float64)
+        self.returns = {int(i): float(r) for i, r in zip(ids, rets, strict=True)}

@@ -1,0 +1,252 @@
+"""Policy and value networks (SPEC.md "The rest of the update").
+
+Separate policy and value MLPs (2 x 64 tanh by default), orthogonal init with gain sqrt(2) on the
+hidden layers, 0.01 on the policy head and 1.0 on the value head, zero biases; a
+state-independent log-std for Box actions (initial 0, HalfCheetah -1.34), logits for Discrete.
+
+All parameters live in ONE flat buffer (``ActorCritic.flat``): the torch module's parameters are
+views into it, so the hand-written numpy update (``trulyppo.update``), the autograd reference
+and the checkpoint all see the same memory with no copies. Layer weights keep torch's
+``(out, in)`` layout, so the state dict loads into plain ``torch.nn.Linear`` layers.
+
+``NumpyPolicy`` is the actors' inference path: a forward over all of an actor's envs at once in
+numpy, cheaper than a torch call per step at these sizes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from trulyppo import distributions as D
+
+BOX = "box"
+DISCRETE = "discrete"
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """Shapes of the networks; fixed by the environment and the config."""
+
+    #: flattened observation size
+    obs_dim: int
+    #: "box" (diagonal Gaussian) or "discrete" (categorical)
+    action_kind: str
+    #: action dimensions (box) or number of actions (discrete)
+    act_dim: int
+    #: hidden layer sizes, shared by the policy and the value MLP
+    hidden: tuple[int, ...] = (64, 64)
+    #: initial log-std of the Gaussian policy
+    init_log_std: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.action_kind not in (BOX, DISCRETE):
+            raise ValueError(f"action_kind must be 'box' or 'discrete', got {self.action_kind!r}")
+        if self.obs_dim <= 0 or self.act_dim <= 0:
+            raise ValueError("obs_dim and act_dim must be positive")
+        if not self.hidden or any(h <= 0 for h in self.hidden):
+            raise ValueError(f"hidden sizes must be positive, got {self.hidden}")
+
+    @property
+    def dist_param_dim(self) -> int:
+        """Width of the recorded behaviour-distribution parameters: [mean, log_std] or logits."""
+        return 2 * self.act_dim if self.action_kind == BOX else self.act_dim
+
+    @property
+    def is_box(self) -> bool:
+        return self.action_kind == BOX
+
+
+def _mlp(sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(nn.Tanh())
+    return nn.Sequential(*layers)
+
+
+def _orthogonal_init(mlp: nn.Sequential, head_gain: float, generator: torch.Generator) -> None:
+    linears = [m for m in mlp if isinstance(m, nn.Linear)]
+    for i, lin in enumerate(linears):
+        gain = head_gain if i == len(linears) - 1 else math.sqrt(2.0)
+        nn.init.orthogonal_(lin.weight, gain=gain, generator=generator)
+        nn.init.zeros_(lin.bias)
+
+
+class ActorCritic(nn.Module):
+    """Policy MLP + value MLP (+ log-std), parameters stored in one flat buffer."""
+
+    def __init__(self, spec: PolicySpec, seed: int = 0, dtype: torch.dtype = torch.float32):
+        super().__init__()
+        self.spec = spec
+        self.pi = _mlp([spec.obs_dim, *spec.hidden, spec.act_dim])
+        self.v = _mlp([spec.obs_dim, *spec.hidden, 1])
+        if spec.is_box:
+            self.log_std = nn.Parameter(torch.full((spec.act_dim,), float(spec.init_log_std)))
+        generator = torch.Generator().manual_seed(seed)
+        _orthogonal_init(self.pi, 0.01, generator)
+        _orthogonal_init(self.v, 1.0, generator)
+        self.to(dtype)
+        # Re-home every parameter into one contiguous buffer (see module docstring).
+        params = list(self.named_parameters())
+        total = sum(p.numel() for _, p in params)
+        self.flat = torch.zeros(total, dtype=dtype)
+        self.layout: dict[str, tuple[int, tuple[int, ...]]] = {}
+        off = 0
+        for name, p in params:
+            n = p.numel()
+            self.flat[off : off + n] = p.detach().reshape(-1)
+            p.data = self.flat[off : off + n].view(p.shape)
+            self.layout[name] = (off, tuple(p.shape))
+            off += n
+
+    @property
+    def num_params(self) -> int:
+        return int(self.flat.numel())
+
+    def flat_numpy(self) -> np.ndarray:
+        """The flat parameter buffer as a numpy view (writes go straight into the module)."""
+        return self.flat.numpy()
+
+    def numpy_state(self) -> dict[str, np.ndarray]:
+        """Copy of the parameters as name -> numpy array (the weights message payload)."""
+        flat = self.flat.detach().numpy()
+        return {
+            name: flat[off : off + int(np.prod(shape))].reshape(shape).copy()
+            for name, (off, shape) in self.layout.items()
+        }
+
+    def load_numpy_state(self, state: Mapping[str, np.ndarray]) -> None:
+        """Write name -> array into the flat buffer, checking names and shapes."""
+        if set(state) != set(self.layout):
+            raise ValueError(
+                f"state has parameters {sorted(state)}, the policy expects {sorted(self.layout)}"
+            )
+        flat = self.flat.detach().numpy()
+        for name, (off, shape) in self.layout.items():
+            arr = np.asarray(state[name])
+            if tuple(arr.shape) != shape:
+                raise ValueError(f"parameter {name}: shape {arr.shape}, expected {shape}")
+            flat[off : off + arr.size] = arr.reshape(-1)
+
+    # --- torch forward, used by the autograd reference update and by tests -------------------
+    def dist_params(self, obs: torch.Tensor) -> torch.Tensor:
+        """Distribution parameters: [mean, log_std] (box) or logits (discrete)."""
+        out = self.pi(obs)
+        if self.spec.is_box:
+            return torch.cat([out, self.log_std.expand_as(out)], dim=-1)
+        return out
+
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.v(obs).squeeze(-1)
+
+
+def log_prob(spec: PolicySpec, dist_params: D.Array, actions: D.Array) -> D.Array:
+    """log pi(a|s) from recorded or fresh distribution parameters (numpy or torch)."""
+    if spec.is_box:
+        mean, log_std = D.split_gaussian(dist_params)
+        return D.gaussian_log_prob(actions, mean, log_std)
+    return D.categorical_log_prob(actions, dist_params)
+
+
+def kl_divergence(spec: PolicySpec, params_old: D.Array, params_new: D.Array) -> D.Array:
+    """Closed-form KL(old || new) per state."""
+    if spec.is_box:
+        mo, lo = D.split_gaussian(params_old)
+        mn, ln = D.split_gaussian(params_new)
+        return D.gaussian_kl(mo, lo, mn, ln)
+    return D.categorical_kl(params_old, params_new)
+
+
+def entropy(spec: PolicySpec, dist_params: D.Array) -> D.Array:
+    """Entropy per state."""
+    if spec.is_box:
+        return D.gaussian_entropy(D.split_gaussian(dist_params)[1])
+    return D.categorical_entropy(dist_params)
+
+
+class NumpyMLP:
+    """Forward pass of a tanh MLP given (out, in) weights, in numpy."""
+
+    def __init__(self, weights: list[np.ndarray], biases: list[np.ndarray]):
+        # Transposed copies once, so each step is a plain row-major matmul.
+        self.wt = [np.ascontiguousarray(w.T) for w in weights]
+        self.b = [np.ascontiguousarray(b) for b in biases]
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        h = x
+        last = len(self.wt) - 1
+        for i, (wt, b) in enumerate(zip(self.wt, self.b, strict=True)):
+            h = h @ wt
+            h += b
+            if i < last:
+                np.tanh(h, out=h)
+        return h
+
+
+def _mlp_from_state(state: Mapping[str, np.ndarray], prefix: str, dtype: np.dtype) -> NumpyMLP:
+    idx = sorted({int(k.split(".")[1]) for k in state if k.startswith(prefix + ".")})
+    ws = [np.asarray(state[f"{prefix}.{i}.weight"], dtype=dtype) for i in idx]
+    bs = [np.asarray(state[f"{prefix}.{i}.bias"], dtype=dtype) for i in idx]
+    return NumpyMLP(ws, bs)
+
+
+class NumpyPolicy:
+    """Batched inference over all of an actor's envs: one call per step, no torch."""
+
+    def __init__(self, spec: PolicySpec, state: Mapping[str, np.ndarray]):
+        self.spec = spec
+        dtype = np.asarray(state["pi.0.weight"]).dtype
+        self.dtype = dtype
+        self.pi = _mlp_from_state(state, "pi", dtype)
+        self.v = _mlp_from_state(state, "v", dtype)
+        self.log_std = np.asarray(state["log_std"], dtype=dtype).copy() if spec.is_box else None
+
+    def forward(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised observations [V, obs_dim] -> (dist params [V, P], values [V])."""
+        x = obs.astype(self.dtype, copy=False)
+        out = self.pi(x)
+        if self.log_std is not None:
+            out = np.concatenate([out, np.broadcast_to(self.log_std, out.shape)], axis=-1)
+        return out, self.v(x)[:, 0]
+
+    def value(self, obs: np.ndarray) -> np.ndarray:
+        return self.v(obs.astype(self.dtype, copy=False))[:, 0]
+
+    def sample(
+        self, obs: np.ndarray, rngs: list[np.random.Generator], deterministic: bool = False
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """One action per env, each from its own generator (so batching never changes a draw).
+
+        Returns (actions, logp, dist_params, values).
+        """
+        params, values = self.forward(obs)
+        n = params.shape[0]
+        if self.spec.is_box:
+            d = self.spec.act_dim
+            mean = params[:, :d]
+            if deterministic:
+                actions = mean.copy()
+            else:
+                noise = np.stack([rng.standard_normal(d) for rng in rngs]).astype(self.dtype)
+                actions = mean + np.exp(params[:, d:]) * noise
+        else:
+            logp_all = D.categorical_log_softmax(params)
+            if deterministic:
+                actions = logp_all.argmax(-1)
+            else:
+                u = np.array([rng.random() for rng in rngs])
+                cdf = np.cumsum(np.exp(logp_all.astype(np.float64)), axis=-1)
+                actions = np.minimum(
+                    (cdf < u[:, None] * cdf[:, -1:]).sum(-1), self.spec.act_dim - 1
+                )
+            actions = actions.astype(np.int64)
+        assert params.shape[0] == n
+        logp = log_prob(self.spec, params, actions)
+        return actions, logp, params, values
