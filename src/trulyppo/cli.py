@@ -121,6 +121,7 @@ def _add_transport_flags(p: argparse.ArgumentParser, learner: bool) -> None:
         )
     g.add_argument(
         "--zenoh-connect",
+        "--connect",
         action="append",
         default=None,
         help="Zenoh endpoint (router or learner) to connect to; repeatable",
@@ -188,6 +189,9 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument(
         "--max-chunks", type=int, default=0, help="stop after this many chunks (0: run on)"
     )
+    a.add_argument(
+        "--join-timeout", type=float, default=30.0, help="seconds to wait for the learner"
+    )
     _add_transport_flags(a, learner=False)
     return p
 
@@ -235,18 +239,42 @@ def cmd_train(args: argparse.Namespace) -> int:
         run_dir = args.run_dir or Path("runs") / run_id
     if not re.fullmatch(r"[A-Za-z0-9_.-]{1,128}", run_id):
         _fail(f"run id {run_id!r} must be 1-128 characters of [A-Za-z0-9_.-]")
-    if cfg.runtime == "inprocess":
-        if cfg.mode != "sync":
-            _fail("--mode async needs --runtime ray (in-process collection is sequential)")
-        runtime: Any = InProcessRuntime(cfg, run_id)
-    else:
-        from trulyppo_actor.actor import RolloutActor
-        from trulyppo_learner.distributed import DistributedRuntime, runtime_options_from_args
+    metrics = None
+    if args.metrics_port:
+        from trulyppo.metrics import LearnerMetrics
 
-        runtime = DistributedRuntime(cfg, run_id, RolloutActor, runtime_options_from_args(args))
-    learner = train(
-        cfg, run_dir, run_id, runtime, resume=args.resume is not None, progress=not args.no_progress
-    )
+        metrics = LearnerMetrics(run_id, cfg.surrogate, cfg.env_id)
+        try:
+            port = metrics.serve(args.metrics_host, args.metrics_port)
+        except OSError as e:
+            _fail(str(e), EXIT_FAILURE)
+        logging.getLogger("trulyppo").info(
+            "metrics on http://%s:%d/metrics", args.metrics_host, port
+        )
+    try:
+        if cfg.runtime == "inprocess":
+            if cfg.mode != "sync":
+                _fail("--mode async needs --runtime ray (in-process collection is sequential)")
+            runtime: Any = InProcessRuntime(cfg, run_id)
+        else:
+            from trulyppo_actor.actor import RolloutActor
+            from trulyppo_learner.distributed import DistributedRuntime, runtime_options_from_args
+
+            runtime = DistributedRuntime(
+                cfg, run_id, RolloutActor, runtime_options_from_args(args), metrics
+            )
+        learner = train(
+            cfg,
+            run_dir,
+            run_id,
+            runtime,
+            resume=args.resume is not None,
+            progress=not args.no_progress,
+            metrics=metrics,
+        )
+    finally:
+        if metrics is not None:
+            metrics.close()
     print(
         f"run {run_id}: {learner.updates} updates, {learner.env_steps} env steps, "
         f"last mean return {learner.recent_mean():.1f}; outputs in {run_dir}"

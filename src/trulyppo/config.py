@@ -129,7 +129,12 @@ class TrainConfig:
                 raise ConfigError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.seed < 0:
             raise ConfigError(f"seed must be >= 0, got {self.seed}")
-        if not self.hidden or any((not isinstance(h, int)) or h <= 0 for h in self.hidden):
+        if not isinstance(self.hidden, tuple):
+            # frozen configs stay hashable; from_mapping converts lists
+            object.__setattr__(self, "hidden", tuple(self.hidden))
+        if not self.hidden or any(
+            isinstance(h, bool) or not isinstance(h, int) or h <= 0 for h in self.hidden
+        ):
             raise ConfigError(f"hidden must be positive layer sizes, got {self.hidden}")
         if self.batch_size < self.minibatches:
             raise ConfigError(
@@ -175,7 +180,17 @@ class TrainConfig:
         if unknown:
             raise ConfigError(f"unknown config keys {unknown}; valid keys: {sorted(known)}")
         kw = dict(data)
+        types = {f.name: f.type for f in fields(cls)}
+        for k, v in kw.items():
+            # YAML 1.1 reads "3e-4" as a string; accept numeric strings for numeric fields
+            if isinstance(v, str) and types.get(k) == "float":
+                try:
+                    kw[k] = float(v)
+                except ValueError:
+                    raise ConfigError(f"{k} must be a finite number, got {v!r}") from None
         if "hidden" in kw:
+            if not isinstance(kw["hidden"], list | tuple):
+                raise ConfigError(f"hidden must be a list of layer sizes, got {kw['hidden']!r}")
             kw["hidden"] = tuple(kw["hidden"])
         if "surrogate_params" in kw:
             sp = kw["surrogate_params"] or {}
@@ -284,7 +299,10 @@ def build_config(
     # surrogate params merge key by key across the layers
     sp: dict[str, float] = {}
     for layer in (data, overrides):
-        sp.update(dict(layer.get("surrogate_params") or {}))
+        layer_sp = layer.get("surrogate_params") or {}
+        if not isinstance(layer_sp, Mapping):
+            raise ConfigError("surrogate_params must be a mapping of parameter names to numbers")
+        sp.update(layer_sp)
     data.update({k: v for k, v in overrides.items() if k != "surrogate_params"})
     defaults = field_defaults()
     env_id = data.get("env_id", defaults["env_id"])

@@ -87,8 +87,13 @@ class ActorCritic(nn.Module):
         self.spec = spec
         self.pi = _mlp([spec.obs_dim, *spec.hidden, spec.act_dim])
         self.v = _mlp([spec.obs_dim, *spec.hidden, 1])
+        # initialise in float64 whatever the target dtype: a float64 model then starts exactly
+        # orthogonal (and at log_std -1.34, not its float32 rounding); float32 rounds once
+        self.to(torch.float64)
         if spec.is_box:
-            self.log_std = nn.Parameter(torch.full((spec.act_dim,), float(spec.init_log_std)))
+            self.log_std = nn.Parameter(
+                torch.full((spec.act_dim,), float(spec.init_log_std), dtype=torch.float64)
+            )
         generator = torch.Generator().manual_seed(seed)
         _orthogonal_init(self.pi, 0.01, generator)
         _orthogonal_init(self.v, 1.0, generator)
@@ -171,53 +176,99 @@ def entropy(spec: PolicySpec, dist_params: D.Array) -> D.Array:
     return D.categorical_entropy(dist_params)
 
 
-class NumpyMLP:
-    """Forward pass of a tanh MLP given (out, in) weights, in numpy."""
-
-    def __init__(self, weights: list[np.ndarray], biases: list[np.ndarray]):
-        # Transposed copies once, so each step is a plain row-major matmul.
-        self.wt = [np.ascontiguousarray(w.T) for w in weights]
-        self.b = [np.ascontiguousarray(b) for b in biases]
-
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        h = x
-        last = len(self.wt) - 1
-        for i, (wt, b) in enumerate(zip(self.wt, self.b, strict=True)):
-            h = h @ wt
-            h += b
-            if i < last:
-                np.tanh(h, out=h)
-        return h
-
-
-def _mlp_from_state(state: Mapping[str, np.ndarray], prefix: str, dtype: np.dtype) -> NumpyMLP:
+def _linear_layers(
+    state: Mapping[str, np.ndarray], prefix: str, dtype: np.dtype
+) -> list[tuple[np.ndarray, np.ndarray]]:
     idx = sorted({int(k.split(".")[1]) for k in state if k.startswith(prefix + ".")})
-    ws = [np.asarray(state[f"{prefix}.{i}.weight"], dtype=dtype) for i in idx]
-    bs = [np.asarray(state[f"{prefix}.{i}.bias"], dtype=dtype) for i in idx]
-    return NumpyMLP(ws, bs)
+    return [
+        (
+            np.asarray(state[f"{prefix}.{i}.weight"], dtype=dtype),
+            np.asarray(state[f"{prefix}.{i}.bias"], dtype=dtype),
+        )
+        for i in idx
+    ]
+
+
+def _block_diag(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = np.zeros((a.shape[0] + b.shape[0], a.shape[1] + b.shape[1]), a.dtype)
+    out[: a.shape[0], : a.shape[1]] = a
+    out[a.shape[0] :, a.shape[1] :] = b
+    return out
 
 
 class NumpyPolicy:
-    """Batched inference over all of an actor's envs: one call per step, no torch."""
+    """Batched inference over all of an actor's envs: one fused forward per step, no torch.
+
+    The policy and value MLPs run as ONE network: the first layers are stacked, the later ones
+    block-diagonal, so a step costs ~3 matmuls instead of 6 plus their adds and tanhs (at batch
+    sizes of 1-16 envs the call count, not the arithmetic, is the cost). Outputs are
+    ``[policy head | value]``.
+    """
 
     def __init__(self, spec: PolicySpec, state: Mapping[str, np.ndarray]):
         self.spec = spec
         dtype = np.asarray(state["pi.0.weight"]).dtype
         self.dtype = dtype
-        self.pi = _mlp_from_state(state, "pi", dtype)
-        self.v = _mlp_from_state(state, "v", dtype)
-        self.log_std = np.asarray(state["log_std"], dtype=dtype).copy() if spec.is_box else None
+        pi = _linear_layers(state, "pi", dtype)
+        v = _linear_layers(state, "v", dtype)
+        if len(pi) != len(v):
+            raise ValueError("policy and value MLPs must have the same depth")
+        self.wt: list[np.ndarray] = []
+        self.b: list[np.ndarray] = []
+        for i, ((wp, bp), (wv, bv)) in enumerate(zip(pi, v, strict=True)):
+            w = np.concatenate([wp, wv], axis=0) if i == 0 else _block_diag(wp, wv)
+            self.wt.append(np.ascontiguousarray(w.T))
+            self.b.append(np.concatenate([bp, bv]))
+        self.n_out = pi[-1][0].shape[0]
+        if spec.is_box:
+            self.log_std = np.asarray(state["log_std"], dtype=dtype).copy()
+            self.std = np.exp(self.log_std)
+            # log N(mean + std*z; mean, std) = -|z|^2/2 - sum(log_std) - d/2 log(2 pi)
+            self.logp_const = dtype.type(-self.log_std.sum() - 0.5 * spec.act_dim * D.LOG_2PI)
+
+    def _net(self, x: np.ndarray) -> np.ndarray:
+        h = x.astype(self.dtype, copy=False)
+        last = len(self.wt) - 1
+        for i in range(last + 1):
+            h = h @ self.wt[i]
+            h += self.b[i]
+            if i < last:
+                np.tanh(h, out=h)
+        return h
 
     def forward(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Normalised observations [V, obs_dim] -> (dist params [V, P], values [V])."""
-        x = obs.astype(self.dtype, copy=False)
-        out = self.pi(x)
-        if self.log_std is not None:
-            out = np.concatenate([out, np.broadcast_to(self.log_std, out.shape)], axis=-1)
-        return out, self.v(x)[:, 0]
+        out = self._net(obs)
+        head = out[:, : self.n_out]
+        if self.spec.is_box:
+            head = np.concatenate([head, np.broadcast_to(self.log_std, head.shape)], axis=-1)
+        return head, out[:, self.n_out]
 
     def value(self, obs: np.ndarray) -> np.ndarray:
-        return self.v(obs.astype(self.dtype, copy=False))[:, 0]
+        return self._net(obs)[:, self.n_out]
+
+    def act_box(
+        self, obs: np.ndarray, rngs: list[np.random.Generator]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The actors' hot path for Gaussian policies: (actions, logp, mean, values).
+
+        The log-std is state-independent, so the caller records it once per chunk.
+        """
+        if len(rngs) != obs.shape[0]:
+            raise ValueError(f"{obs.shape[0]} observations but {len(rngs)} generators")
+        out = self._net(obs)
+        d = self.n_out
+        mean = out[:, :d]
+        if len(rngs) == 1:
+            noise = rngs[0].standard_normal((1, d), dtype=self.dtype)
+        else:
+            noise = np.stack([rng.standard_normal(d, dtype=self.dtype) for rng in rngs])
+        actions = noise * self.std
+        actions += mean
+        logp = (noise * noise).sum(-1)
+        logp *= -0.5
+        logp += self.logp_const
+        return actions, logp, mean, out[:, d]
 
     def sample(
         self, obs: np.ndarray, rngs: list[np.random.Generator], deterministic: bool = False
@@ -226,16 +277,13 @@ class NumpyPolicy:
 
         Returns (actions, logp, dist_params, values).
         """
+        if self.spec.is_box and not deterministic:
+            actions, logp, mean, values = self.act_box(obs, rngs)
+            params = np.concatenate([mean, np.broadcast_to(self.log_std, mean.shape)], axis=-1)
+            return actions, logp, params, values
         params, values = self.forward(obs)
-        n = params.shape[0]
         if self.spec.is_box:
-            d = self.spec.act_dim
-            mean = params[:, :d]
-            if deterministic:
-                actions = mean.copy()
-            else:
-                noise = np.stack([rng.standard_normal(d) for rng in rngs]).astype(self.dtype)
-                actions = mean + np.exp(params[:, d:]) * noise
+            actions = params[:, : self.spec.act_dim].copy()
         else:
             logp_all = D.categorical_log_softmax(params)
             if deterministic:
@@ -247,6 +295,5 @@ class NumpyPolicy:
                     (cdf < u[:, None] * cdf[:, -1:]).sum(-1), self.spec.act_dim - 1
                 )
             actions = actions.astype(np.int64)
-        assert params.shape[0] == n
         logp = log_prob(self.spec, params, actions)
         return actions, logp, params, values

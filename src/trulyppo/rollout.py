@@ -19,7 +19,7 @@ import numpy as np
 
 from trulyppo.chunk import Chunk
 from trulyppo.envs import make_env, probe_env
-from trulyppo.normalize import normalize_obs
+from trulyppo.normalize import CLIP, EPS
 from trulyppo.policy import NumpyPolicy, PolicySpec
 
 
@@ -66,7 +66,8 @@ class Collector:
         self.ep_length = np.zeros(len(env_ids), np.int64)
         self.seq = 0
         self.policy: NumpyPolicy | None = None
-        self.norm_state: Mapping[str, np.ndarray] | None = None
+        self.norm_mean: np.ndarray | None = None
+        self.norm_denom: np.ndarray | None = None
         self.policy_version = -1
         self.times = CollectTimes()
 
@@ -75,29 +76,39 @@ class Collector:
     ) -> None:
         """Swap in new weights; called between chunks only."""
         self.policy = NumpyPolicy(self.spec, state)
-        self.norm_state = {k: np.asarray(v, np.float64) for k, v in obs_norm.items()}
+        if obs_norm:
+            mean = np.asarray(obs_norm["mean"], np.float64)
+            var = np.asarray(obs_norm["var"], np.float64)
+            # the same arithmetic as trulyppo.normalize.normalize_obs, with the sqrt hoisted
+            self.norm_mean, self.norm_denom = mean, np.sqrt(var + EPS)
+        else:  # the learner does not normalise observations
+            self.norm_mean = self.norm_denom = None
         self.policy_version = int(version)
 
     def _norm(self, obs: np.ndarray) -> np.ndarray:
-        if self.normalize and self.norm_state is not None:
-            return normalize_obs(obs, self.norm_state)
-        return obs
+        if not self.normalize or self.norm_mean is None or self.norm_denom is None:
+            return obs
+        out = obs - self.norm_mean
+        out /= self.norm_denom
+        np.minimum(out, CLIP, out=out)
+        np.maximum(out, -CLIP, out=out)
+        return out
 
     def collect(self) -> Chunk:
         """Step every env ``steps_per_env`` times and return the chunk."""
         if self.policy is None:
             raise RuntimeError("collect() before set_weights()")
         policy = self.policy
+        box = self.spec.is_box
         T, V, D = self.steps, len(self.envs), self.spec.obs_dim
         P = self.spec.dist_param_dim
+        A = self.spec.act_dim
         obs_buf = np.empty((T, V, D), np.float64)
-        act_buf = (
-            np.empty((T, V, self.spec.act_dim), policy.dtype)
-            if self.spec.is_box
-            else np.empty((T, V), np.int64)
-        )
+        act_buf = np.empty((T, V, A), policy.dtype) if box else np.empty((T, V), np.int64)
         logp_buf = np.empty((T, V), policy.dtype)
         dist_buf = np.empty((T, V, P), policy.dtype)
+        if box:
+            dist_buf[:, :, A:] = policy.log_std  # state-independent: written once per chunk
         val_buf = np.empty((T, V), policy.dtype)
         rew_buf = np.empty((T, V), np.float64)
         term_buf = np.zeros((T, V), bool)
@@ -107,23 +118,32 @@ class Collector:
         ep_ret: list[float] = []
         ep_len: list[int] = []
         ep_t: list[int] = []
+        rngs = self.rngs
+        envs = self.envs
+        low, high = self.low, self.high
         t_inf = t_env = 0.0
-        t0 = time.perf_counter()
+        clock = time.perf_counter
+        t0 = clock()
         obs = self.obs
         for t in range(T):
-            ta = time.perf_counter()
-            actions, logp, params, values = policy.sample(self._norm(obs), self.rngs)
-            tb = time.perf_counter()
+            ta = clock()
             obs_buf[t] = obs
+            if box:
+                actions, logp, mean, values = policy.act_box(self._norm(obs), rngs)
+                dist_buf[t, :, :A] = mean
+                env_actions = np.minimum(np.maximum(actions, low), high)
+            else:
+                actions, logp, params, values = policy.sample(self._norm(obs), rngs)
+                dist_buf[t] = params
+                env_actions = actions
             act_buf[t] = actions
             logp_buf[t] = logp
-            dist_buf[t] = params
             val_buf[t] = values
-            env_actions = np.clip(actions, self.low, self.high) if self.spec.is_box else actions
+            tb = clock()
             next_obs = np.empty_like(obs)
-            for i, env in enumerate(self.envs):
+            for i in range(V):
+                env = envs[i]
                 o, r, term, trunc, _ = env.step(env_actions[i])
-                o = np.asarray(o, np.float64).reshape(-1)
                 rew_buf[t, i] = r
                 self.ep_return[i] += r
                 self.ep_length[i] += 1
@@ -132,17 +152,17 @@ class Collector:
                     trunc_buf[t, i] = bool(trunc) and not term
                     if trunc_buf[t, i]:
                         final_index.append(t * V + i)
-                        final_obs.append(o)
+                        final_obs.append(np.asarray(o, np.float64).reshape(-1))
                     ep_ret.append(float(self.ep_return[i]))
                     ep_len.append(int(self.ep_length[i]))
                     ep_t.append(t)
                     self.ep_return[i] = 0.0
                     self.ep_length[i] = 0
-                    o = np.asarray(env.reset()[0], np.float64).reshape(-1)
-                next_obs[i] = o
+                    o = env.reset()[0]
+                next_obs[i] = np.ravel(o)
             obs = next_obs
             t_inf += tb - ta
-            t_env += time.perf_counter() - tb
+            t_env += clock() - tb
         self.obs = obs
         fobs = np.stack(final_obs) if final_obs else np.zeros((0, D))
         fval = policy.value(self._norm(fobs)) if final_obs else np.zeros(0, policy.dtype)

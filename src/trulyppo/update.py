@@ -513,10 +513,10 @@ class AutogradUpdater:
             gnorm = float(torch.nn.utils.clip_grad_norm_(params, s.max_grad_norm))
             self.opt.step()
             if steps == 0:
-                first_dev = float((ratio - 1.0).abs().max())
-                first_kl = float(kl.max())
-            pl_sum += float(policy_loss)
-            vl_sum += float(value_loss)
+                first_dev = float((ratio.detach() - 1.0).abs().max())
+                first_kl = float(kl.detach().max())
+            pl_sum += float(policy_loss.detach())
+            vl_sum += float(value_loss.detach())
             mf_sum += float(out.mask_fraction)
             gn_sum += gnorm
             steps += 1
@@ -553,6 +553,7 @@ class AutogradUpdater:
 
     def load_optimizer_state(self, state: Mapping[str, np.ndarray]) -> None:
         step = int(np.asarray(state["step"]))
+        self.opt.state.clear()
         if step == 0:
             return
         m, v = np.asarray(state["m"]), np.asarray(state["v"])

@@ -971,7 +971,7 @@ def test_fuzz_byte_mutations(base: int, mutations: list[tuple[str, int, Any]]) -
 _junk = st.recursive(
     st.none()
     | st.booleans()
-    | st.integers(-(2**64) + 1, 2**64 - 1)
+    | st.integers(-(2**63), 2**64 - 1)  # what msgpack can encode
     | st.floats(allow_nan=True, allow_infinity=True)
     | st.text(max_size=8)
     | st.binary(max_size=32),

@@ -14,6 +14,7 @@ import math
 import time
 from collections import deque
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -30,6 +31,19 @@ from trulyppo.update import Batch, UpdateSettings, UpdateStats, make_updater
 
 #: the minibatch-order generator's stream, apart from the envs' seeds
 _MINIBATCH_STREAM = 0x5EED
+
+
+@dataclass(frozen=True)
+class UpdateResult:
+    """What one update produced."""
+
+    stats: UpdateStats
+    #: the updates.jsonl fields known to the learner (the loop adds timing)
+    record: dict[str, Any]
+    #: finished episodes as (env_steps, return, length)
+    episodes: list[tuple[int, float, int]]
+    #: policy lag of each chunk of the batch, in versions
+    lags: np.ndarray
 
 
 def policy_spec(cfg: TrainConfig) -> PolicySpec:
@@ -77,7 +91,8 @@ class Learner:
             run_id=self.run_id,
             policy_version=self.version,
             state=self.model.numpy_state(),
-            obs_norm=self.norm_history[self.version],
+            # no normaliser state = "do not normalise" (tells standalone actors too)
+            obs_norm=self.norm_history[self.version] if self.cfg.normalize_obs else {},
             surrogate=self.surrogate.name,
             surrogate_params=dict(self.surrogate.params),
             mode=self.cfg.mode,
@@ -112,6 +127,11 @@ class Learner:
         episodes: list[tuple[int, float, int]] = []
         for c in chunks:
             T, V = c.num_steps, c.num_envs
+            if c.seq == 0:
+                # a fresh collector (new run, restarted actor): its episodes start anew, so the
+                # discounted return of the old incarnation must not carry over
+                for e in c.env_ids:
+                    self.reward_scaler.forget(int(e))
             norm = self.norm_history[c.policy_version]
             obs = normalize_obs(c.obs, norm) if cfg.normalize_obs else c.obs
             dones = c.terminated | c.truncated
@@ -154,10 +174,8 @@ class Learner:
         episodes.sort()
         return batch, episodes
 
-    def train_on(
-        self, chunks: Sequence[Chunk]
-    ) -> tuple[UpdateStats, dict[str, Any], list[tuple[int, float, int]]]:
-        """One update on these chunks; returns the stats, the updates.jsonl fields, episodes."""
+    def train_on(self, chunks: Sequence[Chunk]) -> UpdateResult:
+        """One update on these chunks."""
         if not chunks:
             raise ValueError("train_on needs at least one chunk")
         self._anneal()
@@ -192,7 +210,7 @@ class Learner:
         params = self.surrogate.params
         if self.surrogate.name == "ppo-penalty":
             rec["beta"] = float(params["beta"])
-        return stats, rec, episodes
+        return UpdateResult(stats, rec, episodes, lags)
 
     # --- checkpoint state --------------------------------------------------------------------
     def state(self) -> dict[str, Any]:

@@ -19,6 +19,7 @@ from typing import IO, Any, Protocol
 from trulyppo import checkpoint
 from trulyppo.chunk import Chunk, WeightsMessage
 from trulyppo.config import TrainConfig
+from trulyppo.metrics import LearnerMetrics
 from trulyppo.rollout import Collector
 from trulyppo_learner.core import Learner, policy_spec
 
@@ -162,6 +163,7 @@ def train(
     resume: bool = False,
     progress: bool = True,
     on_update: Hook | None = None,
+    metrics: LearnerMetrics | None = None,
 ) -> Learner:
     """Run until ``cfg.total_steps`` env steps; returns the learner (final state)."""
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -197,7 +199,8 @@ def train(
             t0 = time.perf_counter()
             chunks = runtime.collect(learner.version)
             collect_seconds = time.perf_counter() - t0
-            stats, rec, episodes = learner.train_on(chunks)
+            res = learner.train_on(chunks)
+            rec, episodes = res.record, res.episodes
             runtime.publish(learner.weights_message())
             now = time.perf_counter()
             steps = sum(c.env_steps for c in chunks)
@@ -206,8 +209,19 @@ def train(
             rec["collect_seconds"] = collect_seconds
             t_prev = now
             runlog.write(rec, episodes)
+            if metrics is not None:
+                metrics.add_env_steps(steps)
+                metrics.observe_episodes([r for _, r, _ in episodes])
+                metrics.observe_update(
+                    rec,
+                    res.stats.ratio,
+                    res.stats.kl,
+                    rec["update_seconds"],
+                    collect_seconds,
+                    res.lags,
+                )
             if on_update is not None:
-                on_update(learner, {**rec, "_stats": stats, "_episodes": episodes})
+                on_update(learner, {**rec, "_stats": res.stats, "_episodes": episodes})
             if cfg.checkpoint_every and learner.updates % cfg.checkpoint_every == 0:
                 checkpoint.save(run_dir, learner.updates, learner.state(), cfg.keep_checkpoints)
             bar.update(learner.env_steps, rec["sps"], rec["episode_return_mean"])

@@ -1,0 +1,975 @@
+"""Zenoh transport: key expressions, session settings, per-topic QoS, bounded inboxes.
+
+Payloads are opaque ``bytes`` here (``trulyppo.wire`` owns the encoding); this module knows
+nothing of Ray or msgpack.
+
+Topics
+======
+
+=====================================  ================  ====================================
+key expression                         direction         helper
+=====================================  ================  ====================================
+``trulyppo/<run_id>/traj/<actor_id>``  actor -> learner  :func:`traj_key`, :func:`traj_selector`
+``trulyppo/<run_id>/weights``          learner -> actors :func:`weights_key` (+ a queryable)
+``trulyppo/<run_id>/heartbeat/<id>``   actor -> learner  :func:`heartbeat_key`,
+                                                         :func:`heartbeat_selector`
+=====================================  ================  ====================================
+
+QoS per topic, chosen on purpose
+================================
+
+================  ===========  ==========  ================  =======
+topic             reliability  congestion  priority          express
+================  ===========  ==========  ================  =======
+weights           reliable     BLOCK       INTERACTIVE_HIGH  no
+trajectories      reliable     BLOCK       DATA              no
+heartbeats        reliable     DROP        INTERACTIVE_LOW   yes
+================  ===========  ==========  ================  =======
+
+* **Weights** must never be dropped (in sync mode an actor that misses a version would wait for
+  it forever), so BLOCK + reliable. The highest priority of the three puts them in their own
+  transmission queue, ahead of trajectory fragments on the same link. Replies to
+  :func:`fetch_latest` inherit the query's QoS, which uses the same priority and BLOCK.
+* **Trajectories: BLOCK, not DROP.** Measured on loopback (300 KB chunks, a consumer that
+  takes 20 ms per chunk while the publisher sends 200 as fast as it can, ``indirect=False``
+  callback): with DROP the publisher returns after 0.05 s and only 73 / 200 chunks arrive - the
+  other 127 vanish inside Zenoh with no counter anywhere. With BLOCK the publisher is slowed to
+  the consumer's pace (2.9 s, the longest single ``put`` 1.3 s) and all 200 arrive in order.
+  Losing data inside the transport is invisible; losing it in the learner's
+  :class:`BoundedInbox` is counted (``dropped``) and policy-aware (oldest first - PPO wants the
+  freshest on-policy data). So the network path is lossless and the *one* place where
+  trajectories are dropped is the inbox. Because the inbox callback never blocks, actors only
+  feel back-pressure when the link or the learner *process* is saturated (the Zenoh receive
+  thread waiting for the GIL), which is what back-pressure should mean.
+
+  What happens under overload: a learner slower than its actors fills the inbox and drops the
+  oldest chunks (``dropped`` grows, actors keep running). A learner process that stops reading
+  the socket altogether (stopped in a debugger, GIL held for seconds) makes actors' ``put``
+  block; after Zenoh's ``transport/link/tx/queue/congestion_control/block/wait_before_close``
+  (5 s) the sender closes that transport, the data queued on it is lost, and the session
+  reconnects by itself (measured: the put blocked 5.00 s, the link came back 0.6 s later). The
+  same bound applies to the learner's weights broadcast if one actor wedges: at most 5 s of
+  stall, then that actor is cut off and catches up with :func:`fetch_latest`.
+* **Heartbeats** are tiny and periodic; a late one is worthless and the next one is a second
+  away, so DROP + express (sent immediately, never batched). Their priority sits above
+  trajectories so a congested data queue does not hold them back.
+
+Subscriber callbacks run with ``indirect=False`` (on Zenoh's receive thread). zenoh-python's
+default (``indirect=True``) hands every sample to a Python thread through an *unbounded*
+internal queue: measured, a slow consumer then never slows the publisher (200 x 300 KB
+published in 0.1 s against a 4 s consumer) and memory grows without bound. With
+``indirect=False`` the :class:`BoundedInbox` really is the bound, and its callback only copies
+the payload and appends (drop-oldest), so it never stalls the receive thread.
+
+Shared memory is off by default: Zenoh's SHM transport allocates a 16 MiB pool per process in
+``/dev/shm`` (where Ray's object store also lives, and Docker gives 64 MiB by default) and leaves
+its files behind on SIGKILL; on loopback it bought nothing measurable for 300 KB messages.
+
+Measured on a 2-vCPU container, loopback TCP, peer to peer (see
+``tests/integration/test_transport.py``, which prints the numbers): 200 x 300 KB trajectories
+at roughly 250-650 MB/s (varies run to run), in order, byte-identical; weights (100 KB)
+publish -> subscriber callback p50 about 0.2-0.4 ms.
+
+Topologies
+==========
+
+* default (laptop): the learner is a peer *listening* on ``tcp/127.0.0.1:7447``; actors are
+  peers (or clients) *connecting* to it. No router, multicast scouting off, loopback only.
+* router: everybody connects to a ``zenohd`` - or to ``python -m trulyppo.transport router
+  --listen tcp/0.0.0.0:7447`` (a router session from zenoh-python, no extra binary).
+* ``config_file``: a full Zenoh JSON5 file; explicitly set fields still override it.
+
+Reconnection: clients and peers keep retrying their ``connect`` endpoints forever once open
+(``connect/retry``: 250 ms doubling to 2 s here, Zenoh's default is 1 s -> 4 s). A client must
+reach its router within ``connect_timeout_s`` at open (``connect/timeout_ms`` +
+``connect/exit_on_failure``) or :func:`open_session` raises :class:`TransportError`; a peer
+opens at once and connects in the background (``connect/timeout_ms: -1``). Nothing is stored
+and forwarded: what is published while disconnected is lost, whatever the QoS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import contextlib
+import json
+import re
+import signal
+import sys
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Literal, Self, TextIO
+
+import zenoh
+
+__all__ = [
+    "DEFAULT_ENDPOINT",
+    "HEARTBEAT_QOS",
+    "KEY_PREFIX",
+    "TRAJ_QOS",
+    "WEIGHTS_QOS",
+    "BoundedInbox",
+    "LatestValueQueryable",
+    "Message",
+    "TopicPublisher",
+    "TopicQoS",
+    "TransportError",
+    "WeightsBroadcaster",
+    "ZenohSettings",
+    "actor_id_from_key",
+    "declare_heartbeat_publisher",
+    "declare_publisher",
+    "declare_trajectory_publisher",
+    "declare_weights_publisher",
+    "fetch_latest",
+    "heartbeat_key",
+    "heartbeat_selector",
+    "open_session",
+    "subscribe",
+    "traj_key",
+    "traj_selector",
+    "wait_connected",
+    "weights_key",
+]
+
+KEY_PREFIX = "trulyppo"
+#: where the learner listens by default (loopback only)
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_MAX_MESSAGE_BYTES = 16 << 20
+
+Mode = Literal["peer", "client", "router"]
+_MODES: tuple[str, ...] = ("peer", "client", "router")
+
+
+class TransportError(RuntimeError):
+    """A Zenoh session or operation failed (cannot listen, cannot connect, closed session)."""
+
+
+# --------------------------------------------------------------------------------------------
+# key expressions
+
+#: run ids and actor ids become single key segments: 1-64 chars, first one alphanumeric, no
+#: '/', '*', '$', '#', '?' (':' is allowed because the wire format's actor ids allow it)
+_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.:-]{0,63}")
+
+
+def _check_id(what: str, value: str) -> str:
+    if not isinstance(value, str) or _ID_RE.fullmatch(value) is None:
+        raise ValueError(
+            f"invalid {what} {value!r}: expected 1-64 characters of [A-Za-z0-9_.:-] starting "
+            "with a letter or digit (it becomes one Zenoh key segment)"
+        )
+    return value
+
+
+def traj_key(run_id: str, actor_id: str) -> str:
+    """``trulyppo/<run_id>/traj/<actor_id>``: where one actor publishes its chunks."""
+    return f"{KEY_PREFIX}/{_check_id('run_id', run_id)}/traj/{_check_id('actor_id', actor_id)}"
+
+
+def traj_selector(run_id: str) -> str:
+    """``trulyppo/<run_id>/traj/**``: every actor's chunks (the learner subscribes to this)."""
+    return f"{KEY_PREFIX}/{_check_id('run_id', run_id)}/traj/**"
+
+
+def weights_key(run_id: str) -> str:
+    """``trulyppo/<run_id>/weights``: the learner's broadcast and its latest-value queryable."""
+    return f"{KEY_PREFIX}/{_check_id('run_id', run_id)}/weights"
+
+
+def heartbeat_key(run_id: str, actor_id: str) -> str:
+    """``trulyppo/<run_id>/heartbeat/<actor_id>``."""
+    rid = _check_id("run_id", run_id)
+    return f"{KEY_PREFIX}/{rid}/heartbeat/{_check_id('actor_id', actor_id)}"
+
+
+def heartbeat_selector(run_id: str) -> str:
+    """``trulyppo/<run_id>/heartbeat/**``."""
+    return f"{KEY_PREFIX}/{_check_id('run_id', run_id)}/heartbeat/**"
+
+
+def actor_id_from_key(key: str) -> str:
+    """The actor id of a ``traj`` or ``heartbeat`` key (ValueError for anything else)."""
+    parts = key.split("/")
+    if (
+        len(parts) != 4
+        or parts[0] != KEY_PREFIX
+        or parts[2] not in ("traj", "heartbeat")
+        or _ID_RE.fullmatch(parts[1]) is None
+        or _ID_RE.fullmatch(parts[3]) is None
+    ):
+        raise ValueError(f"not a trulyppo actor key: {key!r}")
+    return parts[3]
+
+
+# --------------------------------------------------------------------------------------------
+# settings
+
+_ENDPOINT_RE = re.compile(
+    r"(?P<proto>tcp|tls|udp|quic|ws)/"
+    r"(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(?P<port>[0-9]{1,5})"
+    r"(?P<meta>[?#].*)?"
+)
+_UNIX_RE = re.compile(r"unixsock-stream/.+")
+
+
+def _check_endpoint(endpoint: str, *, listening: bool) -> None:
+    if not isinstance(endpoint, str):
+        raise ValueError(f"endpoint must be a string, got {endpoint!r}")
+    if _UNIX_RE.fullmatch(endpoint):
+        return
+    m = _ENDPOINT_RE.fullmatch(endpoint)
+    if m is None:
+        raise ValueError(
+            f"invalid Zenoh endpoint {endpoint!r}: expected <proto>/<host>:<port> with proto "
+            "one of tcp, tls, udp, quic, ws (e.g. tcp/127.0.0.1:7447)"
+        )
+    port = int(m.group("port"))
+    if port > 65535 or (port == 0 and not listening):
+        raise ValueError(f"invalid port in Zenoh endpoint {endpoint!r}")
+
+
+def _check_file(what: str, path: str | None) -> None:
+    if path is not None and not Path(path).is_file():
+        raise ValueError(f"{what} {path!r} does not exist or is not a file")
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """How to open a Zenoh session; :meth:`to_config` turns it into a ``zenoh.Config``.
+
+    ``mode`` None means "peer", or whatever ``config_file`` says when one is given. With a
+    ``config_file``, only the fields set here explicitly are applied on top of it.
+    """
+
+    mode: Mode | None = None
+    #: endpoints to listen on, e.g. ``("tcp/127.0.0.1:7447",)``
+    listen: tuple[str, ...] = ()
+    #: endpoints (router or learner) to connect to
+    connect: tuple[str, ...] = ()
+    #: a full Zenoh JSON5 configuration file to start from
+    config_file: str | None = None
+    #: Zenoh ``transport/auth/usrpwd`` credentials this node presents
+    username: str | None = None
+    password: str | None = None
+    #: listening side of usrpwd auth: file of ``user:password`` lines it accepts
+    auth_dictionary_file: str | None = None
+    #: TLS (``tls/`` endpoints): CA that signed the other side's certificate
+    tls_root_ca: str | None = None
+    #: this node's certificate / private key (used when listening, and when connecting if mTLS)
+    tls_cert: str | None = None
+    tls_key: str | None = None
+    tls_enable_mtls: bool = False
+    #: refuse a server certificate whose name does not match the endpoint's host
+    tls_verify_name: bool = True
+    #: largest message accepted (``transport/link/rx/max_message_size``) and sent by publishers
+    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
+    #: client mode: how long open may try to reach the router before failing
+    connect_timeout_s: float = 10.0
+    #: reconnect backoff: first retry after this, doubling up to ``retry_max_s``
+    retry_initial_s: float = 0.25
+    retry_max_s: float = 2.0
+    #: Zenoh shared-memory transport (off: see the module docstring)
+    shared_memory: bool = False
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "listen", _as_tuple("listen", self.listen))
+        object.__setattr__(self, "connect", _as_tuple("connect", self.connect))
+        if self.mode is not None and self.mode not in _MODES:
+            raise ValueError(f"mode must be one of {', '.join(_MODES)}, got {self.mode!r}")
+        for ep in self.listen:
+            _check_endpoint(ep, listening=True)
+        for ep in self.connect:
+            _check_endpoint(ep, listening=False)
+        if self.config_file is None:
+            if self.mode == "client" and not self.connect:
+                raise ValueError("client mode needs at least one connect endpoint")
+            if self.mode == "client" and self.listen:
+                raise ValueError("client mode cannot listen; use peer mode to listen")
+        _check_file("config_file", self.config_file)
+        if (self.username is None) != (self.password is None):
+            raise ValueError("username and password must be given together")
+        if self.username is not None and (not self.username or ":" in self.username):
+            raise ValueError("username must be non-empty and must not contain ':'")
+        _check_file("auth_dictionary_file", self.auth_dictionary_file)
+        _check_file("tls_root_ca", self.tls_root_ca)
+        _check_file("tls_cert", self.tls_cert)
+        _check_file("tls_key", self.tls_key)
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("tls_cert and tls_key must be given together")
+        if self.config_file is None:
+            if any(ep.startswith("tls/") for ep in self.listen) and self.tls_cert is None:
+                raise ValueError("listening on a tls/ endpoint needs tls_cert and tls_key")
+            if self.tls_enable_mtls and (self.tls_cert is None or self.tls_root_ca is None):
+                raise ValueError("mTLS needs tls_cert, tls_key and tls_root_ca")
+        if not isinstance(self.max_message_bytes, int) or self.max_message_bytes < 1024:
+            raise ValueError(f"max_message_bytes must be an int >= 1024: {self.max_message_bytes}")
+        if not self.connect_timeout_s > 0:
+            raise ValueError("connect_timeout_s must be > 0")
+        if not 0 < self.retry_initial_s <= self.retry_max_s:
+            raise ValueError("need 0 < retry_initial_s <= retry_max_s")
+
+    # --- convenience constructors ------------------------------------------------------------
+    @classmethod
+    def loopback_learner(cls, port: int = 7447, **kw: Any) -> ZenohSettings:
+        """The default learner: a peer listening on ``tcp/127.0.0.1:<port>``."""
+        return cls(mode="peer", listen=(f"tcp/127.0.0.1:{port}",), **kw)
+
+    @classmethod
+    def loopback_actor(cls, port: int = 7447, **kw: Any) -> ZenohSettings:
+        """The default actor: a peer connecting to the loopback learner."""
+        return cls(mode="peer", connect=(f"tcp/127.0.0.1:{port}",), **kw)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data (lists, not tuples) to hand to another process; see :meth:`from_dict`."""
+        d = asdict(self)
+        d["listen"] = list(self.listen)
+        d["connect"] = list(self.connect)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any] | None) -> ZenohSettings:
+        """Inverse of :meth:`to_dict`; unknown keys are a ValueError."""
+        d = dict(d or {})
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown Zenoh settings {unknown}; known: {sorted(known)}")
+        return cls(**d)
+
+    # --- config ------------------------------------------------------------------------------
+    @property
+    def effective_mode(self) -> str:
+        if self.mode is not None:
+            return self.mode
+        if self.config_file is not None:
+            mode = json.loads(zenoh.Config.from_file(self.config_file).get_json("mode"))
+            if mode in _MODES:
+                return str(mode)
+        return "peer"
+
+    def _overrides(self) -> list[tuple[str, Any]]:
+        """(config path, JSON value) pairs applied on top of the base config."""
+        explicit_only = self.config_file is not None
+        out: list[tuple[str, Any]] = []
+        mode = self.effective_mode
+        if self.mode is not None or not explicit_only:
+            out.append(("mode", mode))
+        retry = {
+            "period_init_ms": int(self.retry_initial_s * 1000),
+            "period_max_ms": int(self.retry_max_s * 1000),
+            "period_increase_factor": 2,
+        }
+        if not explicit_only:
+            out += [
+                # loopback by default: no multicast; gossip lets peers learn each other
+                ("scouting/multicast/enabled", False),
+                ("scouting/gossip/enabled", True),
+                # no listen endpoint means none (Zenoh's peer default is tcp/[::]:0)
+                ("listen/endpoints", list(self.listen)),
+                # a listen failure (port in use) is an immediate error, not a retry loop
+                ("listen/timeout_ms", 0),
+                ("listen/exit_on_failure", True),
+                ("connect/endpoints", list(self.connect)),
+                ("connect/retry", retry),
+                ("transport/link/rx/max_message_size", self.max_message_bytes),
+                ("transport/shared_memory/enabled", self.shared_memory),
+            ]
+            if mode == "client":
+                # must reach the router within the bound, retrying meanwhile; once open it
+                # reconnects forever on its own
+                out += [
+                    ("connect/timeout_ms", int(self.connect_timeout_s * 1000)),
+                    ("connect/exit_on_failure", True),
+                ]
+            else:
+                # peers/routers open at once and keep (re)connecting in the background
+                out += [("connect/timeout_ms", -1), ("connect/exit_on_failure", False)]
+        else:
+            if self.listen:
+                out.append(("listen/endpoints", list(self.listen)))
+            if self.connect:
+                out += [("connect/endpoints", list(self.connect)), ("connect/retry", retry)]
+            if self.max_message_bytes != DEFAULT_MAX_MESSAGE_BYTES:
+                out.append(("transport/link/rx/max_message_size", self.max_message_bytes))
+        if self.username is not None:
+            out += [
+                ("transport/auth/usrpwd/user", self.username),
+                ("transport/auth/usrpwd/password", self.password),
+            ]
+        if self.auth_dictionary_file is not None:
+            out.append(("transport/auth/usrpwd/dictionary_file", self.auth_dictionary_file))
+        tls = "transport/link/tls/"
+        if self.tls_root_ca is not None:
+            out.append((tls + "root_ca_certificate", self.tls_root_ca))
+        if self.tls_cert is not None:
+            out += [
+                (tls + "listen_certificate", self.tls_cert),
+                (tls + "listen_private_key", self.tls_key),
+            ]
+            if self.tls_enable_mtls:
+                out += [
+                    (tls + "connect_certificate", self.tls_cert),
+                    (tls + "connect_private_key", self.tls_key),
+                ]
+        if self.tls_enable_mtls:
+            out.append((tls + "enable_mtls", True))
+        if not self.tls_verify_name:
+            out.append((tls + "verify_name_on_connect", False))
+        return out
+
+    def to_config(self) -> zenoh.Config:
+        """Build the ``zenoh.Config`` (ValueError if Zenoh refuses a file or a key)."""
+        try:
+            if self.config_file is not None:
+                config = zenoh.Config.from_file(self.config_file)
+            else:
+                config = zenoh.Config()
+            for path, value in self._overrides():
+                config.insert_json5(path, json.dumps(value))
+        except zenoh.ZError as err:
+            raise ValueError(f"invalid Zenoh configuration: {err}") from err
+        return config
+
+    def describe(self) -> str:
+        """One line for logs and error messages (no secrets)."""
+        parts = [f"mode={self.effective_mode}"]
+        if self.listen:
+            parts.append(f"listen={list(self.listen)}")
+        if self.connect:
+            parts.append(f"connect={list(self.connect)}")
+        if self.config_file:
+            parts.append(f"config_file={self.config_file}")
+        if self.username:
+            parts.append(f"user={self.username}")
+        return " ".join(parts)
+
+
+def _as_tuple(what: str, value: Any) -> tuple[str, ...]:
+    if value is None:
+        return ()
+    if isinstance(value, str):
+        return (value,)
+    if isinstance(value, Sequence):
+        return tuple(value)
+    raise ValueError(f"{what} must be a sequence of endpoint strings, got {value!r}")
+
+
+# --------------------------------------------------------------------------------------------
+# session
+
+
+def open_session(settings: ZenohSettings, timeout_s: float | None = None) -> zenoh.Session:
+    """Open a session, bounded in time; :class:`TransportError` if Zenoh cannot.
+
+    A listen endpoint already in use fails at once; a client that cannot reach its router fails
+    after ``settings.connect_timeout_s``. ``timeout_s`` (default: connect timeout + 5 s) bounds
+    the whole call even if a custom config file asks Zenoh to wait forever.
+    """
+    config = settings.to_config()
+    bound = settings.connect_timeout_s + 5.0 if timeout_s is None else timeout_s
+    box: dict[str, Any] = {}
+    lock = threading.Lock()
+
+    def _open() -> None:
+        try:
+            session = zenoh.open(config)
+        except BaseException as err:  # handed to the caller below
+            with lock:
+                box["error"] = err
+            return
+        with lock:
+            if box.get("abandoned"):
+                session.close()  # the caller gave up on us
+            else:
+                box["session"] = session
+
+    t = threading.Thread(target=_open, name="zenoh-open", daemon=True)
+    t.start()
+    t.join(bound)
+    with lock:
+        if "session" in box:
+            session: zenoh.Session = box["session"]
+            return session
+        err = box.get("error")
+        if err is None:
+            box["abandoned"] = True
+            raise TransportError(
+                f"opening a Zenoh session ({settings.describe()}) took longer than {bound:.1f} s"
+            )
+    hint = ""
+    text = str(err)
+    if "Address already in use" in text:
+        hint = " (the listen port is already in use: another learner or router?)"
+    elif "Unable to connect" in text:
+        hint = " (is the router/learner up, and are the credentials/certificates right?)"
+    first_line = text.splitlines()[0] if text else type(err).__name__
+    raise TransportError(
+        f"cannot open Zenoh session ({settings.describe()}): {first_line}{hint}"
+    ) from err
+
+
+def wait_connected(session: zenoh.Session, timeout: float) -> bool:
+    """Wait (bounded) until the session has at least one router or peer; False on timeout."""
+    deadline = time.monotonic() + timeout
+    while True:
+        info = session.info
+        if info.routers_zid() or info.peers_zid():
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.02)
+
+
+# --------------------------------------------------------------------------------------------
+# publishing
+
+
+@dataclass(frozen=True)
+class TopicQoS:
+    congestion_control: zenoh.CongestionControl
+    priority: zenoh.Priority
+    express: bool
+    reliability: zenoh.Reliability
+
+
+WEIGHTS_QOS = TopicQoS(
+    zenoh.CongestionControl.BLOCK,
+    zenoh.Priority.INTERACTIVE_HIGH,
+    False,
+    zenoh.Reliability.RELIABLE,
+)
+TRAJ_QOS = TopicQoS(
+    zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA, False, zenoh.Reliability.RELIABLE
+)
+HEARTBEAT_QOS = TopicQoS(
+    zenoh.CongestionControl.DROP,
+    zenoh.Priority.INTERACTIVE_LOW,
+    True,
+    zenoh.Reliability.RELIABLE,
+)
+
+
+class TopicPublisher:
+    """A declared Zenoh publisher with a size check and counters.
+
+    ``put`` may block (BLOCK topics) while the link is saturated; ``put_seconds`` accumulates
+    that time, so callers can export back-pressure as a metric.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        qos: TopicQoS,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    ) -> None:
+        self.key = key
+        self.qos = qos
+        self.max_message_bytes = max_message_bytes
+        self.sent = 0
+        self.sent_bytes = 0
+        self.put_seconds = 0.0
+        self.max_put_seconds = 0.0
+        self._closed = False
+        try:
+            self._pub = session.declare_publisher(
+                key,
+                congestion_control=qos.congestion_control,
+                priority=qos.priority,
+                express=qos.express,
+                reliability=qos.reliability,
+            )
+        except zenoh.ZError as err:
+            raise TransportError(f"cannot declare publisher on {key}: {err}") from err
+
+    def put(self, payload: bytes) -> None:
+        """Publish one message (ValueError if larger than ``max_message_bytes``)."""
+        n = len(payload)
+        if n > self.max_message_bytes:
+            # receivers would silently drop it (their defragmentation limit)
+            raise ValueError(
+                f"message of {n} bytes on {self.key} exceeds max_message_bytes "
+                f"{self.max_message_bytes}"
+            )
+        if self._closed:
+            raise TransportError(f"publisher on {self.key} is closed")
+        t0 = time.monotonic()
+        try:
+            self._pub.put(payload)
+        except zenoh.ZError as err:
+            raise TransportError(f"put on {self.key} failed: {err}") from err
+        dt = time.monotonic() - t0
+        self.put_seconds += dt
+        self.max_put_seconds = max(self.max_put_seconds, dt)
+        self.sent += 1
+        self.sent_bytes += n
+
+    @property
+    def has_subscribers(self) -> bool:
+        """Whether any subscriber currently matches (False after close)."""
+        if self._closed:
+            return False
+        try:
+            return bool(self._pub.matching_status)
+        except zenoh.ZError:
+            return False
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(zenoh.ZError):
+            self._pub.undeclare()
+
+    undeclare = close
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+def declare_publisher(
+    session: zenoh.Session,
+    key: str,
+    qos: TopicQoS,
+    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+) -> TopicPublisher:
+    return TopicPublisher(session, key, qos, max_message_bytes)
+
+
+def declare_trajectory_publisher(
+    session: zenoh.Session, key: str, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
+) -> TopicPublisher:
+    """Reliable, BLOCK, DATA priority: back-pressure instead of silent loss."""
+    return TopicPublisher(session, key, TRAJ_QOS, max_message_bytes)
+
+
+def declare_weights_publisher(
+    session: zenoh.Session, key: str, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
+) -> TopicPublisher:
+    """Reliable, BLOCK, INTERACTIVE_HIGH: never dropped, ahead of trajectories."""
+    return TopicPublisher(session, key, WEIGHTS_QOS, max_message_bytes)
+
+
+def declare_heartbeat_publisher(
+    session: zenoh.Session, key: str, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
+) -> TopicPublisher:
+    """DROP, express: a late heartbeat is worthless."""
+    return TopicPublisher(session, key, HEARTBEAT_QOS, max_message_bytes)
+
+
+# --------------------------------------------------------------------------------------------
+# receiving
+
+
+@dataclass(frozen=True, slots=True)
+class Message:
+    """One received sample: key, payload copy and when it arrived."""
+
+    key: str
+    payload: bytes
+    #: ``time.monotonic()`` at reception (for in-process latencies)
+    received_at: float
+    #: ``time.time()`` at reception (comparable with timestamps from other processes)
+    received_unix: float
+
+
+class BoundedInbox:
+    """Thread-safe FIFO bounded in messages and bytes; drops the OLDEST when full.
+
+    Fed by a Zenoh subscriber callback (:func:`subscribe`), which only copies the payload and
+    appends, so it never blocks Zenoh's receive thread. A single message larger than
+    ``max_bytes`` can never fit; it is discarded and counted in ``dropped`` and ``oversized``.
+    """
+
+    def __init__(self, capacity: int = 64, max_bytes: int = 256 << 20) -> None:
+        if capacity < 1 or max_bytes < 1:
+            raise ValueError("capacity and max_bytes must be >= 1")
+        #: most messages held at once
+        self.capacity = capacity
+        self.max_bytes = max_bytes
+        self._q: collections.deque[Message] = collections.deque()
+        self._nbytes = 0
+        self._cond = threading.Condition(threading.Lock())
+        self._closed = False
+        #: messages handed to the inbox (accepted or not)
+        self.received = 0
+        #: messages discarded: evicted oldest, or oversized
+        self.dropped = 0
+        self.oversized = 0
+
+    # --- producer side -----------------------------------------------------------------------
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        """The Zenoh callback: copy the payload and key, stamp, append. Never raises."""
+        try:
+            self.put(str(sample.key_expr), sample.payload.to_bytes())
+        except Exception:  # a callback must not raise into Zenoh
+            with self._cond:
+                self.dropped += 1
+
+    def put(self, key: str, payload: bytes) -> None:
+        msg = Message(key, payload, time.monotonic(), time.time())
+        n = len(payload)
+        with self._cond:
+            self.received += 1
+            if self._closed:
+                self.dropped += 1
+                return
+            if n > self.max_bytes:
+                self.dropped += 1
+                self.oversized += 1
+                return
+            q = self._q
+            while q and (len(q) >= self.capacity or self._nbytes + n > self.max_bytes):
+                self._nbytes -= len(q.popleft().payload)
+                self.dropped += 1
+            q.append(msg)
+            self._nbytes += n
+            self._cond.notify()
+
+    # --- consumer side -----------------------------------------------------------------------
+    def get(self, timeout: float) -> Message | None:
+        """The oldest message, waiting at most ``timeout`` seconds; None if none came."""
+        deadline = time.monotonic() + max(0.0, timeout)
+        with self._cond:
+            while not self._q:
+                left = deadline - time.monotonic()
+                if left <= 0 or self._closed:
+                    return None
+                self._cond.wait(left)
+            msg = self._q.popleft()
+            self._nbytes -= len(msg.payload)
+            return msg
+
+    def drain(self, max_items: int | None = None) -> list[Message]:
+        """Everything queued now (oldest first, at most ``max_items``), without waiting."""
+        with self._cond:
+            k = len(self._q) if max_items is None else min(max_items, len(self._q))
+            out = [self._q.popleft() for _ in range(k)]
+            self._nbytes -= sum(len(m.payload) for m in out)
+            return out
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._q)
+
+    @property
+    def nbytes(self) -> int:
+        with self._cond:
+            return self._nbytes
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        """Wake any waiter; later samples are counted as dropped."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+
+def subscribe(session: zenoh.Session, selector: str, inbox: BoundedInbox) -> zenoh.Subscriber:
+    """Subscribe ``inbox`` to ``selector``. Keep the handle; ``undeclare()`` it to stop.
+
+    The callback runs on Zenoh's receive thread (``indirect=False``): no hidden unbounded
+    queue between Zenoh and the inbox (see the module docstring).
+    """
+    try:
+        return session.declare_subscriber(
+            selector, zenoh.handlers.Callback(inbox.on_sample, indirect=False)
+        )
+    except zenoh.ZError as err:
+        raise TransportError(f"cannot subscribe to {selector}: {err}") from err
+
+
+# --------------------------------------------------------------------------------------------
+# latest value (late joiners)
+
+
+class LatestValueQueryable:
+    """Learner side: holds the latest payload and answers ``session.get(key)`` with it.
+
+    No value yet means no reply (the query finishes empty, :func:`fetch_latest` returns None).
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, initial: bytes | None = None) -> None:
+        self.key = key
+        self._lock = threading.Lock()
+        self._value = initial
+        self.queries = 0
+        self.replies = 0
+        self._closed = False
+        try:
+            self._queryable = session.declare_queryable(
+                key, zenoh.handlers.Callback(self._on_query), complete=True
+            )
+        except zenoh.ZError as err:
+            raise TransportError(f"cannot declare queryable on {key}: {err}") from err
+
+    def set(self, payload: bytes) -> None:
+        with self._lock:
+            self._value = payload
+
+    @property
+    def latest(self) -> bytes | None:
+        with self._lock:
+            return self._value
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        with query:  # finalises the query even if the reply fails
+            self.queries += 1
+            value = self.latest
+            if value is not None:
+                try:
+                    query.reply(self.key, value)
+                    self.replies += 1
+                except zenoh.ZError:
+                    pass
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(zenoh.ZError):
+            self._queryable.undeclare()
+
+    undeclare = close
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+def fetch_latest(session: zenoh.Session, key: str, timeout: float) -> bytes | None:
+    """Actor side: ask for the latest value of ``key``; None if nobody answered in time."""
+    try:
+        replies = session.get(
+            key,
+            target=zenoh.QueryTarget.BEST_MATCHING,
+            timeout=max(0.01, timeout),
+            # the reply inherits the query's QoS: weights must not be dropped
+            congestion_control=WEIGHTS_QOS.congestion_control,
+            priority=WEIGHTS_QOS.priority,
+        )
+        for reply in replies:  # ends when the query is finalised, at the latest at `timeout`
+            sample = reply.ok
+            if sample is not None:
+                return sample.payload.to_bytes()
+    except zenoh.ZError as err:
+        raise TransportError(f"query on {key} failed: {err}") from err
+    return None
+
+
+class WeightsBroadcaster:
+    """Learner side: publish weights and keep answering late joiners with the latest."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        run_id: str,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    ) -> None:
+        self.key = weights_key(run_id)
+        self.queryable = LatestValueQueryable(session, self.key)
+        try:
+            self.publisher = declare_weights_publisher(session, self.key, max_message_bytes)
+        except BaseException:
+            self.queryable.close()
+            raise
+
+    def publish(self, payload: bytes) -> None:
+        """Make ``payload`` the latest (for queries) and broadcast it."""
+        if len(payload) > self.publisher.max_message_bytes:
+            raise ValueError(
+                f"weights of {len(payload)} bytes exceed max_message_bytes "
+                f"{self.publisher.max_message_bytes}"
+            )
+        self.queryable.set(payload)
+        self.publisher.put(payload)
+
+    @property
+    def latest(self) -> bytes | None:
+        return self.queryable.latest
+
+    def close(self) -> None:
+        self.publisher.close()
+        self.queryable.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+# --------------------------------------------------------------------------------------------
+# a router without zenohd: python -m trulyppo.transport router --listen tcp/127.0.0.1:7447
+
+
+def run_router(
+    settings: ZenohSettings,
+    stop: threading.Event | None = None,
+    out: TextIO | None = None,
+) -> None:
+    """Run a Zenoh router session until ``stop`` is set (or SIGTERM/SIGINT in ``main``).
+
+    Prints ``READY <zid>`` on ``out`` once listening, so a parent process can wait for it.
+    """
+    stop = stop or threading.Event()
+    session = open_session(settings)
+    try:
+        print(f"READY {session.zid()}", file=out or sys.stdout, flush=True)
+        while not stop.wait(0.5):
+            pass
+    finally:
+        session.close()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m trulyppo.transport")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("router", help="run a Zenoh router (a zenohd stand-in)")
+    r.add_argument("--listen", action="append", default=None, help="endpoint; repeatable")
+    r.add_argument("--connect", action="append", default=None, help="other routers")
+    r.add_argument("--config", default=None, help="Zenoh JSON5 config file")
+    r.add_argument("--auth-dictionary", default=None, help="usrpwd user:password file")
+    args = p.parse_args(argv)
+    try:
+        settings = ZenohSettings(
+            mode="router",
+            listen=tuple(args.listen or (() if args.config else ("tcp/127.0.0.1:7447",))),
+            connect=tuple(args.connect or ()),
+            config_file=args.config,
+            auth_dictionary_file=args.auth_dictionary,
+        )
+    except ValueError as err:
+        p.error(str(err))
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        run_router(settings, stop)
+    except TransportError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
