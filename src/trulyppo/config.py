@@ -308,6 +308,11 @@ def build_config(
     env_id = data.get("env_id", defaults["env_id"])
     surrogate = data.get("surrogate", defaults["surrogate"])
     preset = data.get("preset", defaults["preset"])
+    # checked before they are used to probe the env or look up presets
+    if not isinstance(env_id, str) or not env_id:
+        raise ConfigError(f"env_id must be a non-empty string, got {env_id!r}")
+    _choice("surrogate", surrogate, tuple(SURROGATES))
+    _choice("preset", preset, PRESETS)
     if discrete is None:
         from trulyppo.envs import probe_env
 

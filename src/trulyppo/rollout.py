@@ -120,7 +120,8 @@ class Collector:
         ep_t: list[int] = []
         rngs = self.rngs
         envs = self.envs
-        low, high = self.low, self.high
+        low = self.low if self.low is not None else np.full(A, -np.inf)
+        high = self.high if self.high is not None else np.full(A, np.inf)
         t_inf = t_env = 0.0
         clock = time.perf_counter
         t0 = clock()

@@ -63,12 +63,15 @@ the payload and appends (drop-oldest), so it never stalls the receive thread.
 
 Shared memory is off by default: Zenoh's SHM transport allocates a 16 MiB pool per process in
 ``/dev/shm`` (where Ray's object store also lives, and Docker gives 64 MiB by default) and leaves
-its files behind on SIGKILL; on loopback it bought nothing measurable for 300 KB messages.
+its files behind on SIGKILL; on loopback it showed no consistent gain for 300 KB messages
+(one run: 661 MB/s with it, 607 MB/s without).
 
-Measured on a 2-vCPU container, loopback TCP, peer to peer (see
-``tests/integration/test_transport.py``, which prints the numbers): 200 x 300 KB trajectories
-at roughly 250-650 MB/s (varies run to run), in order, byte-identical; weights (100 KB)
-publish -> subscriber callback p50 about 0.2-0.4 ms.
+Measured on a shared 2-vCPU container, loopback TCP (``tests/integration/test_transport.py``
+prints these): 200 x 300 KB trajectories peer -> peer or client -> peer at 125-690 MB/s
+depending on load (typically 450-650), all in order and byte-identical; weights (100 KB)
+publish -> subscriber callback p50 0.15-0.27 ms, p95 0.3-3.8 ms; after a router SIGKILL +
+restart on the same port, both clients pass messages again 0.9 s after the restart (1 s
+outage) and 1.9 s after it (6 s and 12 s outages: bounded by the 2 s retry cap).
 
 Topologies
 ==========
@@ -85,6 +88,12 @@ reach its router within ``connect_timeout_s`` at open (``connect/timeout_ms`` +
 ``connect/exit_on_failure``) or :func:`open_session` raises :class:`TransportError`; a peer
 opens at once and connects in the background (``connect/timeout_ms: -1``). Nothing is stored
 and forwarded: what is published while disconnected is lost, whatever the QoS.
+
+A Zenoh race worth knowing (measured 8 times in 10): when a subscriber is declared *after* two
+peers connected, the publisher's ``matching_status`` turns true a few ms before the route
+exists, and a put in that window is silently lost (20 ms later it is not). The learner
+therefore subscribes to trajectories before it publishes weights, and actors publish only
+after receiving weights; the wire format's sequence numbers expose any gap regardless.
 """
 
 from __future__ import annotations

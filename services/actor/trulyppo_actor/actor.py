@@ -21,46 +21,18 @@ import threading
 import time
 from typing import Any
 
-from trulyppo import transport, wire
+from trulyppo import pin_threads, transport, wire
 from trulyppo.actor_settings import ActorSettings
 from trulyppo.rollout import Collector
 
 log = logging.getLogger("trulyppo.actor")
 
 
-class _LatestSlot:
-    """Holds the newest payload; the Zenoh callback thread writes, the loop reads."""
-
-    def __init__(self) -> None:
-        self._cond = threading.Condition()
-        self._data: bytes | None = None
-        self._serial = 0
-
-    def put(self, data: bytes) -> None:
-        with self._cond:
-            self._data = data
-            self._serial += 1
-            self._cond.notify_all()
-
-    def get(self, after: int, timeout: float) -> tuple[int, bytes | None]:
-        """Wait until something newer than serial ``after`` is there (bounded)."""
-        deadline = time.monotonic() + timeout
-        with self._cond:
-            while self._serial <= after:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return self._serial, None
-                self._cond.wait(left)
-            return self._serial, self._data
-
-
 class ActorLoop:
     """Collect -> encode -> publish, swapping weights between chunks."""
 
     def __init__(self, settings: ActorSettings, incarnation: str | None = None):
-        import torch
-
-        torch.set_num_threads(1)  # inference is numpy; torch must not spin threads here
+        pin_threads()  # one process per core's worth of work: no BLAS/torch thread pools
         self.s = settings
         self.actor_id = f"{settings.name}.{incarnation or secrets.token_hex(3)}"
         self.spec = settings.spec()
@@ -80,16 +52,14 @@ class ActorLoop:
         run_id = settings.run_id
         self.weights_key = transport.weights_key(run_id)
         self.traj_pub = transport.declare_trajectory_publisher(
-            self.session, transport.traj_key(run_id, self.actor_id)
+            self.session, transport.traj_key(run_id, self.actor_id), self.max_bytes
         )
         self.hb_pub = transport.declare_heartbeat_publisher(
             self.session, transport.heartbeat_key(run_id, self.actor_id)
         )
-        self.slot = _LatestSlot()
-        self.weights_sub = self.session.declare_subscriber(
-            self.weights_key, lambda sample: self.slot.put(sample.payload.to_bytes())
-        )
-        self.serial = 0
+        # capacity 1 with drop-oldest: the inbox always holds the newest weights only
+        self.weights_inbox = transport.BoundedInbox(capacity=1, max_bytes=2 * self.max_bytes)
+        self.weights_sub = transport.subscribe(self.session, self.weights_key, self.weights_inbox)
         self.version = -1
         self.chunks_sent = 0
         self._stop = threading.Event()
@@ -122,8 +92,8 @@ class ActorLoop:
         """Block (bounded polls) until weights newer than ``newer_than`` are installed."""
         deadline = float("inf") if timeout is None else time.monotonic() + timeout
         while not self._stop.is_set() and time.monotonic() < deadline:
-            self.serial, data = self.slot.get(self.serial, self.s.weights_poll)
-            if data is not None and self._install(data) and self.version > newer_than:
+            msg = self.weights_inbox.get(self.s.weights_poll)
+            if msg is not None and self._install(msg.payload) and self.version > newer_than:
                 return True
             if self.version > newer_than:
                 return True
@@ -133,9 +103,9 @@ class ActorLoop:
         return self.version > newer_than
 
     def _take_latest(self) -> None:
-        self.serial, data = self.slot.get(self.serial, 0.0)
-        if data is not None:
-            self._install(data)
+        msg = self.weights_inbox.get(0.0)
+        if msg is not None:
+            self._install(msg.payload)
 
     # --- main loop -----------------------------------------------------------------------
     def run(self, max_chunks: int = 0) -> dict[str, Any]:
@@ -182,11 +152,9 @@ class ActorLoop:
     def close(self) -> None:
         self.stop()
         self._hb.join(timeout=2 * self.s.heartbeat_interval)
-        for h in (self.weights_sub, self.traj_pub, self.hb_pub):
-            try:
-                h.undeclare()
-            except Exception as e:
-                log.debug("undeclare failed: %s", e)
+        self.weights_sub.undeclare()
+        self.traj_pub.close()
+        self.hb_pub.close()
         self.session.close()
         self.collector.close()
 

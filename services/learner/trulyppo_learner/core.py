@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from trulyppo import pin_threads
 from trulyppo.chunk import Chunk, WeightsMessage
 from trulyppo.config import TrainConfig
 from trulyppo.envs import probe_env
@@ -29,6 +30,8 @@ from trulyppo.policy import ActorCritic, PolicySpec
 from trulyppo.surrogates import make_surrogate
 from trulyppo.update import Batch, UpdateSettings, UpdateStats, make_updater
 
+#: actor-id prefixes of the actors a learner starts itself (Ray slots, in-process collectors)
+MANAGED_PREFIXES = ("actor-", "inproc-")
 #: the minibatch-order generator's stream, apart from the envs' seeds
 _MINIBATCH_STREAM = 0x5EED
 
@@ -57,6 +60,7 @@ class Learner:
     """Owns the networks, optimiser, normalisers, surrogate and counters of one run."""
 
     def __init__(self, cfg: TrainConfig, run_id: str):
+        pin_threads()
         self.cfg = cfg
         self.run_id = run_id
         self.spec = policy_spec(cfg)
@@ -205,6 +209,9 @@ class Learner:
             "policy_version": self.version,
             "policy_lag_max": float(lags.max()),
             "policy_lag_mean": float(lags.mean()),
+            "chunks": len(chunks),
+            # chunks from actors the learner did not start (``trulyppo actor``)
+            "external_chunks": sum(not c.actor_id.startswith(MANAGED_PREFIXES) for c in chunks),
             "update_seconds": update_seconds,
         }
         params = self.surrogate.params

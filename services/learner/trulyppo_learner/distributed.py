@@ -132,10 +132,10 @@ class DistributedRuntime:
             run_id=run_id,
             obs_dim=self.spec.obs_dim,
             action_kind=self.spec.action_kind,
-            act_dim=self.spec.act_dim if self.spec.is_box else None,
-            n_actions=None if self.spec.is_box else self.spec.act_dim,
+            act_dim=self.spec.act_dim if self.spec.is_box else 0,
+            n_actions=0 if self.spec.is_box else self.spec.act_dim,
             dist_param_dim=self.spec.dist_param_dim,
-            max_steps=max(cfg.steps_per_env, 1 << 16),
+            max_steps=max(cfg.steps_per_env, 4096),
             max_envs=1024,
             max_bytes=opts.max_message_bytes,
         )
@@ -199,16 +199,13 @@ class DistributedRuntime:
         self.session = transport.open_session(self._learner_zenoh())
         self.inbox = transport.BoundedInbox(
             capacity=self.opts.inbox_capacity,
-            max_bytes=self.opts.inbox_capacity * self.opts.max_message_bytes,
+            max_bytes=max(256 << 20, 2 * self.opts.max_message_bytes),
         )
         self.traj_sub = transport.subscribe(
             self.session, transport.traj_selector(self.run_id), self.inbox
         )
-        self.weights_pub = transport.declare_weights_publisher(
-            self.session, transport.weights_key(self.run_id)
-        )
-        self.queryable = transport.LatestValueQueryable(
-            self.session, transport.weights_key(self.run_id)
+        self.weights = transport.WeightsBroadcaster(
+            self.session, self.run_id, self.opts.max_message_bytes
         )
         self.publish(weights)
         self._init_ray()
@@ -216,7 +213,7 @@ class DistributedRuntime:
         if cpus is None:
             total = float(ray.available_resources().get("CPU", 1.0))
             cpus = min(1.0, max(total / self.cfg.actors, 0.01))
-        remote_cls = ray.remote(self.actor_cls)
+        remote_cls: Any = ray.remote(self.actor_cls)
         V = self.cfg.envs_per_actor
         zcfg = self._actor_zenoh()
         for a in range(self.cfg.actors):
@@ -247,9 +244,7 @@ class DistributedRuntime:
 
     # --- weights -----------------------------------------------------------------------------
     def publish(self, weights: WeightsMessage) -> None:
-        data = wire.encode_weights(weights)
-        self.queryable.set(data)
-        self.weights_pub.put(data)
+        self.weights.publish(wire.encode_weights(weights))
         if self.metrics is not None:
             self.metrics.weights_published()
 
@@ -447,13 +442,12 @@ class DistributedRuntime:
                 for s in self.slots:
                     ray.kill(s.handle, no_restart=True)
         finally:
-            for h in ("traj_sub", "weights_pub", "queryable"):
-                obj = getattr(self, h, None)
-                if obj is not None:
-                    try:
-                        obj.undeclare()
-                    except Exception as e:
-                        log.debug("undeclare %s: %s", h, e)
+            sub = getattr(self, "traj_sub", None)
+            if sub is not None:
+                sub.undeclare()
+            weights = getattr(self, "weights", None)
+            if weights is not None:
+                weights.close()
             if self.session is not None:
                 self.session.close()
             if self.started_ray and self.opts.ray_address is None:

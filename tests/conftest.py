@@ -1,0 +1,123 @@
+"""Shared fixtures. Keep this small: a free-port helper and a Zenoh router subprocess.
+
+(Session-wide fixtures, e.g. a Ray runtime, go in their own section below.)
+"""
+
+from __future__ import annotations
+
+import os
+import selectors
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+# --- ports -----------------------------------------------------------------------------------
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port the kernel considers free right now on ``host`` (random, so parallel runs
+    rarely collide; whoever binds it next may still race us, which is acceptable in tests)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def free_tcp_port() -> int:
+    return free_port()
+
+
+@pytest.fixture
+def free_port_factory() -> Callable[[], int]:
+    """For tests that need several ports."""
+    return free_port
+
+
+# --- Zenoh router subprocess -----------------------------------------------------------------
+
+
+class ZenohRouter:
+    """``python -m trulyppo.transport router`` on a loopback port, as a separate process."""
+
+    def __init__(self, port: int, log_dir: Path, auth_dictionary: Path | None = None) -> None:
+        self.port = port
+        self.auth_dictionary = auth_dictionary
+        self.log_path = log_dir / f"zenoh-router-{port}.log"
+        self.proc: subprocess.Popen[str] | None = None
+        self.starts = 0
+
+    @property
+    def endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.port}"
+
+    def start(self, timeout: float = 15.0) -> ZenohRouter:
+        """Start (or restart on the same port) and wait, bounded, for its READY line."""
+        assert self.proc is None or self.proc.poll() is not None, "router already running"
+        cmd = [sys.executable, "-m", "trulyppo.transport", "router", "--listen", self.endpoint]
+        if self.auth_dictionary is not None:
+            cmd += ["--auth-dictionary", str(self.auth_dictionary)]
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.starts += 1
+        with open(self.log_path, "a") as log:
+            self.proc = subprocess.Popen(
+                cmd, stdout=subprocess.PIPE, stderr=log, text=True, env=env
+            )
+        assert self.proc.stdout is not None
+        deadline = time.monotonic() + timeout
+        with selectors.DefaultSelector() as sel:
+            sel.register(self.proc.stdout, selectors.EVENT_READ)
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0 or self.proc.poll() is not None:
+                    self.kill()
+                    raise RuntimeError(
+                        f"Zenoh router on {self.endpoint} did not start: "
+                        f"{self.log_path.read_text()[-2000:]}"
+                    )
+                if sel.select(timeout=left):
+                    line = self.proc.stdout.readline()
+                    if line.startswith("READY"):
+                        return self
+
+    def kill(self) -> None:
+        """SIGKILL (no goodbye to the clients) and reap."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+        self._reap()
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+        self._reap()
+
+    def _reap(self) -> None:
+        if self.proc is not None:
+            self.proc.wait(timeout=10)
+            if self.proc.stdout is not None:
+                self.proc.stdout.close()
+
+
+@pytest.fixture
+def zenoh_router(tmp_path: Path) -> Iterator[Callable[..., ZenohRouter]]:
+    """Factory: ``zenoh_router(auth_dictionary=None)`` starts a router on a free port; every
+    router it started is stopped at teardown."""
+    routers: list[ZenohRouter] = []
+
+    def _start(auth_dictionary: Path | None = None) -> ZenohRouter:
+        r = ZenohRouter(free_port(), tmp_path, auth_dictionary)
+        routers.append(r)
+        return r.start()
+
+    yield _start
+    for r in routers:
+        r.stop()

@@ -1,0 +1,209 @@
+"""The real ``trulyppo`` console entry point, as a subprocess: bad input is one line, no traceback.
+
+Every bad invocation must exit non-zero with exactly one line on stderr that starts with
+``trulyppo: error:`` (cli.py's contract), and print no traceback.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ERROR_PREFIX = "trulyppo: error:"
+NO_METRICS = ("--metrics-port", "0")
+
+
+def run_cli(*args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    """``python -m trulyppo.cli ARGS`` (what the ``trulyppo`` console script runs)."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+    return subprocess.run(
+        [sys.executable, "-m", "trulyppo.cli", *args],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
+
+
+def assert_one_line_error(proc: subprocess.CompletedProcess[str], needle: str = "") -> str:
+    lines = proc.stderr.splitlines()
+    detail = f"rc={proc.returncode}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}"
+    assert proc.returncode != 0, detail
+    assert "Traceback" not in proc.stderr, detail
+    assert len(lines) == 1, detail
+    assert lines[0].startswith(ERROR_PREFIX), detail
+    assert needle.lower() in lines[0].lower(), detail
+    return lines[0]
+
+
+@pytest.fixture
+def train_args(tmp_path: Path) -> list[str]:
+    """A valid in-process train command; a case adds the one bad piece. (No /metrics server:
+    port 0, so parallel runs never collide on the default port.)"""
+    return [
+        "train",
+        "--runtime",
+        "inprocess",
+        "--total-steps",
+        "64",
+        "--no-progress",
+        "--metrics-port",
+        "0",
+        "--run-dir",
+        str(tmp_path / "run"),
+    ]
+
+
+# --- flags -------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [
+        pytest.param(["--no-such-flag"], "--no-such-flag", id="unknown-flag"),
+        pytest.param(["--epochs", "abc"], "--epochs", id="bad-type-int"),
+        pytest.param(["--lr", "fast"], "--lr", id="bad-type-float"),
+        pytest.param(["--surrogate", "nope"], "surrogate", id="unknown-surrogate"),
+        pytest.param(["--env", "NoSuchEnv-v0"], "NoSuchEnv-v0", id="unknown-env"),
+        pytest.param(["--surrogate", "ppo", "--epsilon", "1.5"], "epsilon", id="epsilon-1.5"),
+        pytest.param(["--surrogate", "ppo", "--epsilon", "nan"], "epsilon", id="epsilon-nan"),
+        pytest.param(["--delta", "0"], "delta", id="delta-0"),
+        pytest.param(["--alpha", "-1"], "alpha", id="alpha-negative"),
+        pytest.param(["--surrogate", "ppo-penalty", "--kl-target", "0"], "kl_target", id="kl0"),
+        pytest.param(["--surrogate", "ppo", "--delta", "0.1"], "delta", id="param-not-taken"),
+        pytest.param(["--surrogate", "a2c", "--epsilon", "0.2"], "epsilon", id="a2c-no-params"),
+        pytest.param(["--minibatches", "7"], "divisible", id="non-divisible-minibatches"),
+        pytest.param(["--minibatches", "4096"], "minibatches", id="more-minibatches-than-samples"),
+        pytest.param(["--gamma", "1.5"], "gamma", id="gamma-out-of-range"),
+        pytest.param(["--engine", "gpu"], "engine", id="unknown-engine"),
+        pytest.param(["--mode", "async"], "async", id="async-with-inprocess"),
+        pytest.param(["--run-id", "bad id"], "run id", id="bad-run-id"),
+    ],
+)
+def test_bad_train_flags(train_args: list[str], tmp_path: Path, extra: list[str], needle: str):
+    proc = run_cli(*train_args, *extra, cwd=tmp_path)
+    assert_one_line_error(proc, needle)
+    assert not (tmp_path / "run" / "updates.jsonl").exists(), "a bad command must not train"
+
+
+def test_no_command(tmp_path: Path):
+    assert_one_line_error(run_cli(cwd=tmp_path), "command")
+
+
+# --- YAML --config -----------------------------------------------------------------------------
+def _yaml_case(text: str | None, needle: str, bug: str | None = None, id: str = ""):
+    marks = [pytest.mark.xfail(strict=True, reason=f"BUG: {bug}")] if bug else []
+    return pytest.param(text, needle, marks=marks, id=id)
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        _yaml_case(None, "cannot read", id="missing-file"),
+        _yaml_case("epochs: [1\n", "not valid YAML", id="yaml-syntax-error"),
+        _yaml_case("- 1\n- 2\n", "mapping", id="yaml-not-a-mapping"),
+        _yaml_case("no_such_key: 1\n", "no_such_key", id="unknown-key"),
+        _yaml_case("epochs: abc\n", "epochs", id="bad-type"),
+        _yaml_case("preset: foo\n", "preset", id="unknown-preset"),
+        _yaml_case("surrogate_params: {epsilon: 0.2}\n", "epsilon", id="param-not-taken"),
+        _yaml_case("surrogate: ppo\nsurrogate_params: {epsilon: 2}\n", "epsilon", id="eps-2"),
+        _yaml_case("hidden: 64\n", "hidden", id="hidden-scalar"),
+        _yaml_case(
+            "env_id: 5\n",
+            "env_id",
+            bug="config.py:314 build_config probes the env before validating env_id; "
+            "gym.make(5) raises TypeError -> traceback",
+            id="env-id-not-a-string",
+        ),
+        _yaml_case(
+            "surrogate: [ppo]\n",
+            "surrogate",
+            bug="config.py:268 preset_values does SURROGATE_DEFAULTS.get(list) before the "
+            "surrogate is validated: TypeError unhashable -> traceback",
+            id="surrogate-not-a-string",
+        ),
+        _yaml_case("surrogate_params: 3\n", "surrogate_params", id="surrogate-params-scalar"),
+    ],
+)
+def test_bad_yaml_config(train_args: list[str], tmp_path: Path, text: str | None, needle: str):
+    path = tmp_path / "config.yaml"
+    if text is not None:
+        path.write_text(text)
+    proc = run_cli(*train_args, "--config", str(path), cwd=tmp_path)
+    assert_one_line_error(proc, needle)
+
+
+def test_config_is_a_directory(train_args: list[str], tmp_path: Path):
+    assert_one_line_error(run_cli(*train_args, "--config", str(tmp_path), cwd=tmp_path))
+
+
+# --- eval / resume without checkpoints ---------------------------------------------------------
+def test_eval_without_checkpoints(tmp_path: Path):
+    (tmp_path / "empty").mkdir()
+    proc = run_cli("eval", "--run-dir", str(tmp_path / "empty"), "--episodes", "1", cwd=tmp_path)
+    assert_one_line_error(proc, "checkpoint")
+
+
+def test_eval_of_missing_dir(tmp_path: Path):
+    proc = run_cli("eval", "--run-dir", str(tmp_path / "nope"), cwd=tmp_path)
+    assert_one_line_error(proc, "checkpoint")
+
+
+def test_eval_bad_episodes(tmp_path: Path):
+    proc = run_cli("eval", "--run-dir", str(tmp_path), "--episodes", "0", cwd=tmp_path)
+    assert_one_line_error(proc, "--episodes")
+
+
+def test_resume_without_checkpoints(tmp_path: Path):
+    (tmp_path / "empty").mkdir()
+    proc = run_cli(
+        "train", "--resume", str(tmp_path / "empty"), "--no-progress", *NO_METRICS, cwd=tmp_path
+    )
+    assert_one_line_error(proc, "checkpoint")
+    assert not (tmp_path / "empty" / "updates.jsonl").exists()
+
+
+def test_resume_with_corrupt_checkpoint(tmp_path: Path):
+    ck = tmp_path / "run" / "checkpoints"
+    ck.mkdir(parents=True)
+    (ck / "ckpt-00000001.pt").write_bytes(b"not a checkpoint")
+    proc = run_cli(
+        "train", "--resume", str(tmp_path / "run"), "--no-progress", *NO_METRICS, cwd=tmp_path
+    )
+    # the loader logs a WARNING per unusable file first (its text may span lines: it quotes
+    # torch's message); the error itself is still exactly one line, the last one
+    lines = proc.stderr.splitlines()
+    assert proc.returncode != 0, proc.stderr
+    assert "Traceback" not in proc.stderr, proc.stderr
+    assert [ln for ln in lines if ln.startswith(ERROR_PREFIX)] == lines[-1:], proc.stderr
+    assert "corrupt" in lines[-1], proc.stderr
+
+
+# --- help ----------------------------------------------------------------------------------------
+def test_top_level_help(tmp_path: Path):
+    proc = run_cli("--help", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    for cmd in ("train", "eval", "plot", "actor"):
+        assert cmd in proc.stdout
+    assert proc.stderr == ""
+
+
+def test_train_help_lists_surrogate_and_config_flags(tmp_path: Path):
+    proc = run_cli("train", "--help", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    for flag in ("--epsilon", "--alpha", "--delta", "--beta", "--kl-target", "--config"):
+        assert flag in proc.stdout, f"{flag} missing from train --help"
+    for flag in ("--env", "--surrogate", "--runtime", "--steps-per-env", "--minibatches"):
+        assert flag in proc.stdout
+    assert proc.stderr == ""
+
+
+def test_eval_help(tmp_path: Path):
+    proc = run_cli("eval", "--help", cwd=tmp_path)
+    assert proc.returncode == 0
+    assert "--run-dir" in proc.stdout
+    assert "--episodes" in proc.stdout
