@@ -46,7 +46,10 @@ class OneLineParser(argparse.ArgumentParser):
 def _add_config_flags(p: argparse.ArgumentParser) -> None:
     from trulyppo.config import TrainConfig
 
-    g = p.add_argument_group("training configuration (defaults: the paper's preset)")
+    g = p.add_argument_group(
+        "training configuration (defaults: the paper's preset; every flag can also come from "
+        "the environment as TRULYPPO_<FLAG>, e.g. TRULYPPO_ACTORS=4)"
+    )
     for f in fields(TrainConfig):
         if f.name == "surrogate_params":
             continue
@@ -135,6 +138,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Truly PPO and the surrogates it compares, "
         "as a distributed actor-learner service.",
     )
+    from trulyppo import __version__
+
+    p.add_argument("--version", action="version", version=f"trulyppo {__version__}")
     p.add_argument(
         "--log-level",
         default="INFO",
@@ -207,17 +213,56 @@ def _default_run_id(env_id: str, surrogate: str) -> str:
     return f"{base}-{stamp}-{secrets.token_hex(2)}"
 
 
+def env_var_name(field_name: str) -> str:
+    """``TRULYPPO_<FLAG>`` of a config field: env_id -> TRULYPPO_ENV, actors -> TRULYPPO_ACTORS."""
+    flag = FLAG_NAMES.get(field_name, "--" + field_name.replace("_", "-"))
+    return "TRULYPPO_" + flag.lstrip("-").replace("-", "_").upper()
+
+
+def _from_env(f: Any, raw: str) -> Any:
+    """Parse an env var the way its flag would be parsed; a bad value is a one-line error."""
+    name = env_var_name(f.name)
+    try:
+        if f.type == "bool":
+            low = raw.strip().lower()
+            if low not in ("1", "true", "yes", "on", "0", "false", "no", "off"):
+                raise ValueError(raw)
+            return low in ("1", "true", "yes", "on")
+        if f.type == "int":
+            return int(raw)
+        if f.type == "float":
+            return float(raw)
+        if f.name == "hidden":
+            return _int_list(raw)
+        return raw
+    except (ValueError, argparse.ArgumentTypeError):
+        _fail(f"environment variable {name}={raw!r} is not a valid {f.type}")
+
+
 def config_from_args(args: argparse.Namespace) -> Any:
+    """preset < YAML (--config) < TRULYPPO_* environment variables < flags."""
     from trulyppo.config import TrainConfig, build_config
 
     overrides: dict[str, Any] = {}
     for f in fields(TrainConfig):
+        if f.name == "surrogate_params":
+            continue
         v = getattr(args, f.name, None)
-        if f.name != "surrogate_params" and v is not None:
+        if v is None and (raw := os.environ.get(env_var_name(f.name))) not in (None, ""):
+            v = _from_env(f, raw)
+        if v is not None:
             overrides[f.name] = v
-    sp = {
-        n: getattr(args, "sp_" + n) for n in SURROGATE_FLAGS if getattr(args, "sp_" + n) is not None
-    }
+    sp: dict[str, float] = {}
+    for n in SURROGATE_FLAGS:
+        v = getattr(args, "sp_" + n)
+        raw = os.environ.get("TRULYPPO_" + n.upper())
+        if v is None and raw:
+            try:
+                v = float(raw)
+            except ValueError:
+                _fail(f"environment variable TRULYPPO_{n.upper()}={raw!r} is not a number")
+        if v is not None:
+            sp[n] = v
     if sp:
         overrides["surrogate_params"] = sp
     return build_config(overrides, args.config)

@@ -31,7 +31,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, star
 from prometheus_client.core import HistogramMetricFamily, Metric
 from prometheus_client.utils import floatToGoString
 
-from trulyppo import __version__
+from trulyppo import __version__, wire
 
 # ---------------------------------------------------------------------------------------------
 # Label names
@@ -181,14 +181,8 @@ DURATION_BUCKETS: tuple[float, ...] = (
 POLICY_LAG_BUCKETS: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0, 4.0, 8.0, 16.0)
 
 #: reasons pre-initialised at 0 so every series exists from the first scrape
-REJECTION_REASONS: tuple[str, ...] = (
-    "decode",  # payload does not decode
-    "schema",  # missing field, wrong shape or dtype
-    "run_id",  # chunk of another run
-    "nonfinite",  # NaN / inf in the data
-    "duplicate",  # (actor_id, seq) seen before
-    "version",  # unknown or future policy version
-)
+#: the wire decoder's bounded set of rejection reasons (trulyppo.wire.REASONS)
+REJECTION_REASONS: tuple[str, ...] = tuple(sorted(wire.REASONS))
 ENV_ERROR_REASONS: tuple[str, ...] = (
     "step",  # env.step raised
     "reset",  # env.reset raised

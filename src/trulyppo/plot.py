@@ -7,6 +7,11 @@ is interpolated onto a common timestep grid and drawn as the mean across seeds w
 of +- half the standard deviation, as the paper's figures do. Episode returns are smoothed per
 seed (trailing mean over ``smooth_episodes`` episodes) before the interpolation; the per-update
 diagnostics are not smoothed (spikes of the max ratio / max KL are the point).
+
+The max-ratio and max-KL panels are log-scale (ticks as plain numbers) with the constraints drawn:
+``1 + eps`` (eps = 0.2, the clip range every run's clip fraction is measured against) on the ratio
+panel, and each surrogate's ``delta`` (from ``surrogate_params`` in its config.yaml, when it has
+one) on the KL panel, dashed in the surrogate's colour.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import yaml
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # after matplotlib.use: the backend must be chosen first
+from matplotlib.ticker import FuncFormatter, LogLocator
 
 #: fixed output geometry: FIG_SIZE_IN * DPI = 1800 x 1000 pixels
 FIG_SIZE_IN: tuple[float, float] = (18.0, 10.0)
@@ -52,6 +58,8 @@ class RunData:
     updates: dict[str, np.ndarray]
     episode_steps: np.ndarray
     episode_returns: np.ndarray
+    #: the surrogate's KL threshold (``surrogate_params.delta`` of config.yaml), if it has one
+    delta: float | None = None
 
 
 @dataclass(frozen=True)
@@ -124,6 +132,15 @@ def load_run(run_dir: Path) -> RunData:
     episodes_path = run_dir / "episodes.jsonl"
     episodes = _read_jsonl(episodes_path) if episodes_path.is_file() else []
     name = run_dir.resolve().name
+    params = config.get("surrogate_params")
+    delta: float | None = None
+    if isinstance(params, dict) and params.get("delta") is not None:
+        try:
+            delta = float(params["delta"])
+        except (TypeError, ValueError):
+            delta = None
+        if delta is not None and not (math.isfinite(delta) and delta > 0):
+            delta = None
     return RunData(
         path=run_dir,
         surrogate=str(config.get("surrogate", name)),
@@ -132,6 +149,7 @@ def load_run(run_dir: Path) -> RunData:
         updates=updates,
         episode_steps=_column(episodes, "env_steps"),
         episode_returns=_column(episodes, "return"),
+        delta=delta,
     )
 
 
@@ -199,6 +217,19 @@ def _draw(
     ax.fill_between(grid, lower, upper, color=color, alpha=0.2, linewidth=0)
 
 
+def _plain_number(value: float, _pos: int) -> str:
+    """Log-axis tick label as a plain number (``0.03``, ``2``) instead of ``3x10^-2``."""
+    return f"{value:g}"
+
+
+def _log_axis(ax: Any) -> None:
+    ax.set_yscale("log")
+    ax.yaxis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
+    ax.yaxis.set_minor_locator(LogLocator(base=10.0, subs=tuple(np.arange(1.0, 10.0))))
+    ax.yaxis.set_major_formatter(FuncFormatter(_plain_number))
+    ax.yaxis.set_minor_formatter(FuncFormatter(lambda _v, _p: ""))
+
+
 def plot_runs(run_dirs: Sequence[Path], out: Path, *, smooth_episodes: int = 10) -> PlotInfo:
     """Draw the paper's figure set for ``run_dirs`` into the PNG ``out``; see the module doc."""
     if not run_dirs:
@@ -251,10 +282,27 @@ def plot_runs(run_dirs: Sequence[Path], out: Path, *, smooth_episodes: int = 10)
                 _draw(ax, grid, mean, std, colors[surrogate], label, log)
                 drawn = True
             if title == PANEL_TITLES[2]:
-                ax.axhline(1 + CLIP_EPS, color="black", linestyle="--", linewidth=1, label="1+eps")
+                ax.axhline(
+                    1 + CLIP_EPS,
+                    color="black",
+                    linestyle="--",
+                    linewidth=1,
+                    label=f"1 + eps = {1 + CLIP_EPS:g}",
+                )
                 drawn = True
+            if title == PANEL_TITLES[3] and drawn:
+                for surrogate, members in groups.items():
+                    deltas = sorted({r.delta for r in members if r.delta is not None})
+                    for d in deltas:
+                        ax.axhline(
+                            d,
+                            color=colors[surrogate],
+                            linestyle="--",
+                            linewidth=1,
+                            label=f"delta of {surrogate} = {d:g}",
+                        )
             if log and drawn:
-                ax.set_yscale("log")
+                _log_axis(ax)
             if not drawn:
                 ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
             ax.set_title(title)

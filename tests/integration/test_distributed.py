@@ -315,7 +315,7 @@ def ray_head(tmp_path_factory: pytest.TempPathFactory) -> Any:
 
     os.killpg(proc.pid, signal.SIGTERM)
     try:
-        proc.wait(timeout=30)
+        proc.wait(timeout=10)
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
     log.close()

@@ -95,9 +95,8 @@ def test_no_command(tmp_path: Path):
 
 
 # --- YAML --config -----------------------------------------------------------------------------
-def _yaml_case(text: str | None, needle: str, bug: str | None = None, id: str = ""):
-    marks = [pytest.mark.xfail(strict=True, reason=f"BUG: {bug}")] if bug else []
-    return pytest.param(text, needle, marks=marks, id=id)
+def _yaml_case(text: str | None, needle: str, id: str = ""):
+    return pytest.param(text, needle, id=id)
 
 
 @pytest.mark.parametrize(
@@ -112,20 +111,8 @@ def _yaml_case(text: str | None, needle: str, bug: str | None = None, id: str = 
         _yaml_case("surrogate_params: {epsilon: 0.2}\n", "epsilon", id="param-not-taken"),
         _yaml_case("surrogate: ppo\nsurrogate_params: {epsilon: 2}\n", "epsilon", id="eps-2"),
         _yaml_case("hidden: 64\n", "hidden", id="hidden-scalar"),
-        _yaml_case(
-            "env_id: 5\n",
-            "env_id",
-            bug="config.py:314 build_config probes the env before validating env_id; "
-            "gym.make(5) raises TypeError -> traceback",
-            id="env-id-not-a-string",
-        ),
-        _yaml_case(
-            "surrogate: [ppo]\n",
-            "surrogate",
-            bug="config.py:268 preset_values does SURROGATE_DEFAULTS.get(list) before the "
-            "surrogate is validated: TypeError unhashable -> traceback",
-            id="surrogate-not-a-string",
-        ),
+        _yaml_case("env_id: 5\n", "env_id", id="env-id-not-a-string"),
+        _yaml_case("surrogate: [ppo]\n", "surrogate", id="surrogate-not-a-string"),
         _yaml_case("surrogate_params: 3\n", "surrogate_params", id="surrogate-params-scalar"),
     ],
 )

@@ -417,7 +417,8 @@ def test_alerts_fire_when_they_should(tmp_path: Path) -> None:
                     "values": "0+60x20",
                 },
                 {  # one per minute: background noise, does not fire
-                    "series": f'trulyppo_trajectory_chunks_rejected_total{{{LBL},reason="decode"}}',
+                    "series": "trulyppo_trajectory_chunks_rejected_total"
+                    f'{{{LBL},reason="malformed"}}',
                     "values": "0+1x20",
                 },
             ],

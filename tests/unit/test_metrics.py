@@ -289,7 +289,7 @@ def test_counters_are_monotone_across_scrapes_and_reasons_increment(
     assert value(second, M.CHUNKS_REJECTED_TOTAL, reason="run_id") == 2
     assert value(second, M.CHUNKS_REJECTED_TOTAL, reason="schema") == 1
     assert value(second, M.CHUNKS_REJECTED_TOTAL, reason="brand-new-reason") == 1
-    assert value(second, M.CHUNKS_REJECTED_TOTAL, reason="decode") == 0
+    assert value(second, M.CHUNKS_REJECTED_TOTAL, reason="malformed") == 0
     assert value(second, M.CHUNKS_TOTAL) == 3
     assert value(second, M.CHUNKS_STALE_TOTAL) == 1
     assert value(second, M.CHUNKS_DROPPED_TOTAL) == 3

@@ -185,3 +185,17 @@ def test_seed_band_is_mean_plus_minus_half_std(tmp_path: Path) -> None:
     assert grid[-1] == pytest.approx(1000.0)
     np.testing.assert_allclose(mean, 200.0)
     np.testing.assert_allclose(std, 100.0)
+
+
+def test_delta_comes_from_the_config_and_is_drawn(tmp_path: Path) -> None:
+    d = write_run(tmp_path, "truly-ppo", 0, total_steps=20_000)
+    cfg = yaml.safe_load((d / "config.yaml").read_text())
+    cfg["surrogate_params"] = {"delta": 0.03, "alpha": 5.0}
+    (d / "config.yaml").write_text(yaml.safe_dump(cfg))
+    assert load_run(d).delta == pytest.approx(0.03)
+    p = write_run(tmp_path, "ppo", 0, total_steps=20_000)
+    assert load_run(p).delta is None  # ppo has no delta: nothing drawn for it
+    (p / "config.yaml").write_text("surrogate: ppo\nsurrogate_params: {delta: -1}\n")
+    assert load_run(p).delta is None  # nonsense is ignored, not drawn
+    info = plot_runs([d, p], tmp_path / "delta.png")
+    assert info.surrogates == ("truly-ppo", "ppo")

@@ -45,6 +45,7 @@ def run_standalone(args: argparse.Namespace) -> int:
         listen=(),
         connect=connect,
         config_file=args.zenoh_config,
+        connect_timeout_s=min(10.0, max(1.0, float(args.join_timeout))),
     )
     session = transport.open_session(zs)
     try:
