@@ -10,6 +10,7 @@ This module is pure data: no Ray, no Zenoh, no msgpack (``trulyppo.wire`` owns t
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -68,6 +69,18 @@ class Chunk:
     episode_returns: np.ndarray = field(default_factory=lambda: np.zeros(0))  # [E] float64
     episode_lengths: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # [E]
     episode_end_t: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # [E]
+    #: per-sample validity: False for the samples of an episode the env broke inside this chunk
+    #: (an exception, NaN/Inf, a MuJoCo instability); they never reach a batch. The default
+    #: (a 0-d True) means every sample is valid and becomes a ``[T, V]`` array.
+    valid: np.ndarray = field(default_factory=lambda: np.array(True))  # [T, V] bool
+    #: env errors met while collecting this chunk, by reason (``trulyppo.wire.ENV_ERROR_REASONS``)
+    env_errors: Mapping[str, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if np.ndim(self.valid) == 0:
+            object.__setattr__(
+                self, "valid", np.full(np.shape(self.rewards)[:2], bool(self.valid), bool)
+            )
 
     @property
     def num_steps(self) -> int:
@@ -81,5 +94,10 @@ class Chunk:
 
     @property
     def env_steps(self) -> int:
-        """T * V, the env steps this chunk accounts for."""
+        """T * V, the env steps this chunk accounts for (valid or not)."""
         return self.num_steps * self.num_envs
+
+    @property
+    def num_valid(self) -> int:
+        """Samples that may be trained on."""
+        return int(np.count_nonzero(self.valid))

@@ -130,6 +130,84 @@ def _add_transport_flags(p: argparse.ArgumentParser, learner: bool) -> None:
         help="Zenoh endpoint (router or learner) to connect to; repeatable",
     )
     g.add_argument("--zenoh-config", default=None, help="a full Zenoh JSON5 config file")
+    sec = p.add_argument_group(
+        "transport security (Zenoh user/password and TLS; see docs/reliability.md)"
+    )
+    sec.add_argument(
+        "--zenoh-user",
+        default=None,
+        help="Zenoh usrpwd user name to present (default: $TRULYPPO_ZENOH_USER)",
+    )
+    sec.add_argument(
+        "--zenoh-password-file",
+        default=None,
+        metavar="FILE",
+        help="file holding the Zenoh password (default: $TRULYPPO_ZENOH_PASSWORD; never put a "
+        "password on the command line)",
+    )
+    sec.add_argument(
+        "--zenoh-tls-ca",
+        default=None,
+        metavar="PEM",
+        help="CA certificate that signed the other side's certificate (tls/ endpoints)",
+    )
+    sec.add_argument(
+        "--zenoh-tls-cert",
+        default=None,
+        metavar="PEM",
+        help="this node's TLS certificate (a listening learner; with --zenoh-mtls, clients too)",
+    )
+    sec.add_argument("--zenoh-tls-key", default=None, metavar="PEM", help="its private key")
+    sec.add_argument(
+        "--zenoh-mtls",
+        action="store_true",
+        help="mutual TLS: both sides present certificates signed by --zenoh-tls-ca",
+    )
+    if learner:
+        sec.add_argument(
+            "--zenoh-actor-user",
+            default=None,
+            help="user the Ray actors present (default: --zenoh-user; $TRULYPPO_ZENOH_ACTOR_USER)",
+        )
+        sec.add_argument(
+            "--zenoh-actor-password-file",
+            default=None,
+            metavar="FILE",
+            help="their password file (default: the learner's; $TRULYPPO_ZENOH_ACTOR_PASSWORD)",
+        )
+        sec.add_argument(
+            "--zenoh-auth-dictionary",
+            default=None,
+            metavar="FILE",
+            help="listening learner (no router): file of user:password lines it accepts",
+        )
+        f = p.add_argument_group("fault tolerance")
+        f.add_argument(
+            "--actor-max-restarts",
+            type=int,
+            default=3,
+            help="times a crashed or hung actor is restarted before the run goes on without it",
+        )
+        f.add_argument(
+            "--heartbeat-timeout",
+            type=float,
+            default=10.0,
+            help="seconds without a heartbeat before an actor is declared hung and restarted",
+        )
+        f.add_argument(
+            "--sync-wait",
+            type=float,
+            default=10.0,
+            help="sync mode: seconds a batch waits for actors that are down (restarting, hung) "
+            "after its first chunk arrived; then it trains on the live actors' chunks",
+        )
+    else:
+        p.add_argument(
+            "--idle-timeout",
+            type=float,
+            default=300.0,
+            help="stop when no new weights came for this many seconds (0: never)",
+        )
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -183,12 +183,9 @@ POLICY_LAG_BUCKETS: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0, 4.0, 8.0, 16.0)
 #: reasons pre-initialised at 0 so every series exists from the first scrape
 #: the wire decoder's bounded set of rejection reasons (trulyppo.wire.REASONS)
 REJECTION_REASONS: tuple[str, ...] = tuple(sorted(wire.REASONS))
-ENV_ERROR_REASONS: tuple[str, ...] = (
-    "step",  # env.step raised
-    "reset",  # env.reset raised
-    "nonfinite",  # NaN / inf observation or reward
-    "timeout",  # env did not return in time
-)
+#: the actors' bounded set of env-error reasons (the keys of a chunk's ``env_errors``,
+#: trulyppo.wire.ENV_ERROR_REASONS)
+ENV_ERROR_REASONS: tuple[str, ...] = tuple(wire.ENV_ERROR_REASONS)
 #: at most this many distinct reasons per metric; further ones are counted as ``other``
 MAX_REASONS = 32
 OTHER_REASON = "other"

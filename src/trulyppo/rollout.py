@@ -7,13 +7,27 @@ Determinism: env ``i`` (global index) is reset once with ``seed + i``, and its a
 from its own generator seeded ``(seed, i)``; batching several envs into one forward never changes
 a draw. Envs keep running across chunks (an episode may span chunks); the chunk carries what the
 learner needs to bootstrap at its end.
+
+Unstable simulations never kill the collector nor reach a batch. When ``env.step`` raises,
+returns a NaN/Inf (or beyond ``wire.DEFAULT_MAX_ABS``) observation or reward, or MuJoCo flags the
+simulation unstable (bad qpos/qvel/qacc/ctrl: MuJoCo then silently resets the state), the env is
+reset, every sample of the broken episode inside the current chunk is marked invalid
+(``Chunk.valid``; the learner drops them and cuts GAE there), the broken episode gets no episode
+record, and the error is counted by reason in ``Chunk.env_errors``. An env whose ``reset`` fails
+is rebuilt (``reason="reset"``); one that cannot be reset even then raises (the actor restarts).
+The checks cost one vectorised bound check of the observations per step and two scalar compares
+per env step (plus a counter read for MuJoCo envs); Python 3.11 ``try`` blocks are free.
 """
 
 from __future__ import annotations
 
+import contextlib
+import logging
+import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -21,6 +35,54 @@ from trulyppo.chunk import Chunk
 from trulyppo.envs import make_env, probe_env
 from trulyppo.normalize import CLIP, EPS
 from trulyppo.policy import NumpyPolicy, PolicySpec
+from trulyppo.wire import DEFAULT_MAX_ABS
+
+log = logging.getLogger("trulyppo.rollout")
+
+#: seed offset of a rebuilt env (after a failed reset): seed + env index + this * rebuild number
+REBUILD_SEED_STRIDE = 1_000_003
+#: at most one warning line per env per this many seconds
+_LOG_PERIOD = 10.0
+
+
+def _mujoco_warning(message: str) -> None:
+    """MuJoCo's warnings go to logging (the collector reports instabilities itself, with the
+    env and the step), not to stdout and a MUJOCO_LOG.TXT in the working directory."""
+    log.debug("MuJoCo: %s", message)
+
+
+def _route_mujoco_warnings() -> None:
+    """Install :func:`_mujoco_warning` unless the process already has its own handler."""
+    try:
+        import mujoco
+    except ImportError:
+        return
+    if mujoco.get_mju_user_warning() is None:
+        mujoco.set_mju_user_warning(_mujoco_warning)
+
+
+def _mujoco_bad_warning_slots(env: Any) -> tuple[np.ndarray, tuple[int, ...]] | None:
+    """The live ``data.warning.number`` view of a MuJoCo env and the indices of the warnings
+    that mean an unstable simulation; None for other envs."""
+    data = getattr(getattr(env, "unwrapped", env), "data", None)
+    warning = getattr(data, "warning", None)
+    if warning is None:
+        return None
+    try:
+        import mujoco
+
+        w = mujoco.mjtWarning
+        idx = tuple(
+            int(getattr(w, name))
+            for name in ("mjWARN_BADQPOS", "mjWARN_BADQVEL", "mjWARN_BADQACC", "mjWARN_BADCTRL")
+            if hasattr(w, name)
+        )
+        number = warning.number
+    except (ImportError, AttributeError):
+        return None
+    if not isinstance(number, np.ndarray) or len(idx) != 4:
+        return None
+    return number, idx
 
 
 @dataclass
@@ -48,6 +110,8 @@ class Collector:
     ):
         info = probe_env(env_id)
         self.spec = spec
+        self.env_name = env_id
+        self.seed = int(seed)
         self.env_ids = np.asarray(env_ids, np.int64)
         self.steps = int(steps_per_env)
         self.run_id, self.actor_id = run_id, actor_id
@@ -70,6 +134,17 @@ class Collector:
         self.norm_denom: np.ndarray | None = None
         self.policy_version = -1
         self.times = CollectTimes()
+        #: MuJoCo warning counters per env (None: not a MuJoCo env)
+        self._warn = [_mujoco_bad_warning_slots(env) for env in self.envs]
+        if any(w is not None for w in self._warn):
+            _route_mujoco_warnings()
+        self._rebuilds = [0] * len(env_ids)
+        self._last_log = [-math.inf] * len(env_ids)
+        #: env errors by reason over the collector's life (each chunk carries its own)
+        self.errors_total: dict[str, int] = {}
+        #: ``time.perf_counter()`` of the last step begun (a watchdog reads it: a stuck env.step
+        #: stops it from advancing)
+        self.progress = time.perf_counter()
 
     def set_weights(
         self, version: int, state: Mapping[str, np.ndarray], obs_norm: Mapping[str, np.ndarray]
@@ -113,6 +188,10 @@ class Collector:
         rew_buf = np.empty((T, V), np.float64)
         term_buf = np.zeros((T, V), bool)
         trunc_buf = np.zeros((T, V), bool)
+        valid = np.ones((T, V), bool)
+        errors: dict[str, int] = {}
+        #: step at which each env's running episode started inside this chunk
+        ep_start = [0] * V
         final_index: list[int] = []
         final_obs: list[np.ndarray] = []
         ep_ret: list[float] = []
@@ -120,6 +199,8 @@ class Collector:
         ep_t: list[int] = []
         rngs = self.rngs
         envs = self.envs
+        warn = self._warn
+        lim = DEFAULT_MAX_ABS
         low = self.low if self.low is not None else np.full(A, -np.inf)
         high = self.high if self.high is not None else np.full(A, np.inf)
         t_inf = t_env = 0.0
@@ -127,7 +208,7 @@ class Collector:
         t0 = clock()
         obs = self.obs
         for t in range(T):
-            ta = clock()
+            ta = self.progress = clock()
             obs_buf[t] = obs
             if box:
                 actions, logp, mean, values = policy.act_box(self._norm(obs), rngs)
@@ -144,23 +225,59 @@ class Collector:
             next_obs = np.empty_like(obs)
             for i in range(V):
                 env = envs[i]
-                o, r, term, trunc, _ = env.step(env_actions[i])
+                try:
+                    o, r, term, trunc, _ = env.step(env_actions[i])
+                except Exception as e:  # a crashing simulator must not kill the actor
+                    why = f"{type(e).__name__}: {str(e)[:200]}"
+                    next_obs[i] = self._broken(i, t, "step", why, valid, ep_start, errors)
+                    rew_buf[t, i] = 0.0
+                    continue
+                w = warn[i]
+                if w is not None:
+                    num, (k0, k1, k2, k3) = w
+                    if num[k0] or num[k1] or num[k2] or num[k3]:
+                        num[:] = 0
+                        why = "MuJoCo reported an unstable simulation (bad qpos/qvel/qacc/ctrl)"
+                        next_obs[i] = self._broken(i, t, "unstable", why, valid, ep_start, errors)
+                        rew_buf[t, i] = 0.0
+                        continue
+                if not -lim <= r <= lim:  # NaN fails both comparisons
+                    reason = "nonfinite" if not math.isfinite(r) else "magnitude"
+                    why = f"reward {r!r}"
+                    next_obs[i] = self._broken(i, t, reason, why, valid, ep_start, errors)
+                    rew_buf[t, i] = 0.0
+                    continue
                 rew_buf[t, i] = r
                 self.ep_return[i] += r
                 self.ep_length[i] += 1
                 if term or trunc:
+                    fo = np.asarray(o, np.float64).reshape(-1)
+                    if not np.abs(fo).max() <= lim:
+                        reason = "magnitude" if np.isfinite(fo).all() else "nonfinite"
+                        why = "final observation out of bounds"
+                        next_obs[i] = self._broken(i, t, reason, why, valid, ep_start, errors)
+                        rew_buf[t, i] = 0.0
+                        continue
                     term_buf[t, i] = bool(term)
                     trunc_buf[t, i] = bool(trunc) and not term
                     if trunc_buf[t, i]:
                         final_index.append(t * V + i)
-                        final_obs.append(np.asarray(o, np.float64).reshape(-1))
+                        final_obs.append(fo)
                     ep_ret.append(float(self.ep_return[i]))
                     ep_len.append(int(self.ep_length[i]))
                     ep_t.append(t)
                     self.ep_return[i] = 0.0
                     self.ep_length[i] = 0
-                    o = env.reset()[0]
+                    ep_start[i] = t + 1
+                    o = self._reset(i, errors)
                 next_obs[i] = np.ravel(o)
+            if not np.abs(next_obs).max() <= lim:  # one check per step for all V envs
+                ok = (np.abs(next_obs) <= lim).all(axis=1)
+                for j in np.flatnonzero(~ok).tolist():
+                    reason = "magnitude" if np.isfinite(next_obs[j]).all() else "nonfinite"
+                    why = "observation out of bounds"
+                    next_obs[j] = self._broken(j, t, reason, why, valid, ep_start, errors)
+                    rew_buf[t, j] = 0.0
             obs = next_obs
             t_inf += tb - ta
             t_env += clock() - tb
@@ -189,10 +306,86 @@ class Collector:
             episode_returns=np.asarray(ep_ret, np.float64),
             episode_lengths=np.asarray(ep_len, np.int64),
             episode_end_t=np.asarray(ep_t, np.int64),
+            valid=valid,
+            env_errors=errors,
         )
         self.seq += 1
         self.times = CollectTimes(t_env, t_inf, time.perf_counter() - t0)
         return chunk
+
+    # --- broken envs -------------------------------------------------------------------------
+    def _broken(
+        self,
+        i: int,
+        t: int,
+        reason: str,
+        why: str,
+        valid: np.ndarray,
+        ep_start: list[int],
+        errors: dict[str, int],
+    ) -> np.ndarray:
+        """Env ``i`` broke at step ``t``: discard its episode's samples in this chunk, drop the
+        episode (no record), reset the env; returns the new episode's first observation."""
+        errors[reason] = errors.get(reason, 0) + 1
+        self.errors_total[reason] = self.errors_total.get(reason, 0) + 1
+        start = ep_start[i]
+        valid[start : t + 1, i] = False
+        now = time.monotonic()
+        if now - self._last_log[i] >= _LOG_PERIOD:
+            self._last_log[i] = now
+            log.warning(
+                "%s: env %d broke at step %d of chunk %d (%s: %s); discarded %d samples of its "
+                "episode and reset it (errors so far: %s)",
+                self.actor_id,
+                int(self.env_ids[i]),
+                t,
+                self.seq,
+                reason,
+                why,
+                t + 1 - start,
+                self.errors_total,
+            )
+        self.ep_return[i] = 0.0
+        self.ep_length[i] = 0
+        ep_start[i] = t + 1
+        return self._reset(i, errors)
+
+    def _reset(self, i: int, errors: dict[str, int]) -> np.ndarray:
+        """Reset env ``i``; rebuild it if reset fails or returns garbage (counted as ``reset``)."""
+        lim = DEFAULT_MAX_ABS
+        try:
+            o = np.asarray(self.envs[i].reset()[0], np.float64).reshape(-1)
+            if np.abs(o).max() <= lim:
+                return o
+            why = "reset returned an out-of-bounds observation"
+        except Exception as e:
+            why = f"{type(e).__name__}: {str(e)[:200]}"
+        errors["reset"] = errors.get("reset", 0) + 1
+        self.errors_total["reset"] = self.errors_total.get("reset", 0) + 1
+        self._rebuilds[i] += 1
+        gid = int(self.env_ids[i])
+        now = time.monotonic()
+        if now - self._last_log[i] >= _LOG_PERIOD:
+            self._last_log[i] = now
+            log.warning(
+                "%s: env %d could not be reset (%s); rebuilding it (rebuild %d)",
+                self.actor_id,
+                gid,
+                why,
+                self._rebuilds[i],
+            )
+        with contextlib.suppress(Exception):  # a broken env may not even close
+            self.envs[i].close()
+        env = make_env(self.env_name)
+        self.envs[i] = env
+        self._warn[i] = _mujoco_bad_warning_slots(env)
+        seed = self.seed + gid + REBUILD_SEED_STRIDE * self._rebuilds[i]
+        o = np.asarray(env.reset(seed=seed)[0], np.float64).reshape(-1)
+        if not np.abs(o).max() <= lim:
+            raise RuntimeError(
+                f"env {gid} returns an out-of-bounds observation even after a rebuild"
+            )
+        return o
 
     def close(self) -> None:
         for env in self.envs:

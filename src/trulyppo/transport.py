@@ -102,12 +102,13 @@ import argparse
 import collections
 import contextlib
 import json
+import os
 import re
 import signal
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from types import TracebackType
@@ -130,6 +131,7 @@ __all__ = [
     "WeightsBroadcaster",
     "ZenohSettings",
     "actor_id_from_key",
+    "credentials",
     "declare_heartbeat_publisher",
     "declare_publisher",
     "declare_trajectory_publisher",
@@ -138,6 +140,7 @@ __all__ = [
     "heartbeat_key",
     "heartbeat_selector",
     "open_session",
+    "read_password_file",
     "subscribe",
     "traj_key",
     "traj_selector",
@@ -458,6 +461,58 @@ class ZenohSettings:
         return " ".join(parts)
 
 
+#: environment variables the CLI reads credentials from when no flag gives them (a password on
+#: a command line is visible to every user of the machine in ``ps``)
+USER_ENV = "TRULYPPO_ZENOH_USER"
+PASSWORD_ENV = "TRULYPPO_ZENOH_PASSWORD"
+#: the credentials a learner hands to the Ray actors it starts (default: its own)
+ACTOR_USER_ENV = "TRULYPPO_ZENOH_ACTOR_USER"
+ACTOR_PASSWORD_ENV = "TRULYPPO_ZENOH_ACTOR_PASSWORD"
+
+
+def read_password_file(path: str) -> str:
+    """The password in ``path`` (first line, surrounding whitespace stripped); ValueError if the
+    file is empty. A file readable by group or others is accepted with a warning on stderr."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+        mode = p.stat().st_mode
+    except OSError as err:
+        raise ValueError(f"cannot read the Zenoh password file {path!r}: {err.strerror}") from None
+    password = text.splitlines()[0].strip() if text.strip() else ""
+    if not password:
+        raise ValueError(f"the Zenoh password file {path!r} is empty")
+    if mode & 0o077:
+        print(
+            f"warning: the Zenoh password file {path} is readable by other users "
+            f"(mode {mode & 0o777:o}); chmod 600 it",
+            file=sys.stderr,
+        )
+    return password
+
+
+def credentials(
+    user: str | None,
+    password_file: str | None,
+    env: Mapping[str, str] | None = None,
+    *,
+    user_env: str = USER_ENV,
+    password_env: str = PASSWORD_ENV,
+    flags: str = "--zenoh-user / --zenoh-password-file",
+) -> tuple[str | None, str | None]:
+    """(username, password) from flags, falling back to the environment variables
+    (``TRULYPPO_ZENOH_USER`` / ``TRULYPPO_ZENOH_PASSWORD``); both or neither (ValueError)."""
+    env = os.environ if env is None else env
+    user = user or env.get(user_env) or None
+    password = read_password_file(password_file) if password_file else env.get(password_env) or None
+    if (user is None) != (password is None):
+        raise ValueError(
+            f"Zenoh user/password authentication needs both a user and a password ({flags}, "
+            f"or {user_env} / {password_env})"
+        )
+    return user, password
+
+
 def _as_tuple(what: str, value: Any) -> tuple[str, ...]:
     if value is None:
         return ()
@@ -698,15 +753,30 @@ class BoundedInbox:
     Fed by a Zenoh subscriber callback (:func:`subscribe`), which only copies the payload and
     appends, so it never blocks Zenoh's receive thread. A single message larger than
     ``max_bytes`` can never fit; it is discarded and counted in ``dropped`` and ``oversized``.
+
+    Optional priority lane: messages whose key satisfies ``priority`` (e.g. the keys of the
+    learner's own actors) go to a second FIFO of ``priority_capacity`` messages, which ``get`` and
+    ``drain`` serve first and which the byte bound evicts last. A flood on other keys then only
+    evicts itself: it can never push the expected messages out.
     """
 
-    def __init__(self, capacity: int = 64, max_bytes: int = 256 << 20) -> None:
-        if capacity < 1 or max_bytes < 1:
-            raise ValueError("capacity and max_bytes must be >= 1")
-        #: most messages held at once
+    def __init__(
+        self,
+        capacity: int = 64,
+        max_bytes: int = 256 << 20,
+        *,
+        priority: Callable[[str], bool] | None = None,
+        priority_capacity: int = 16,
+    ) -> None:
+        if capacity < 1 or max_bytes < 1 or priority_capacity < 1:
+            raise ValueError("capacity, priority_capacity and max_bytes must be >= 1")
+        #: most messages held at once (per lane)
         self.capacity = capacity
+        self.priority_capacity = priority_capacity
         self.max_bytes = max_bytes
+        self._priority = priority
         self._q: collections.deque[Message] = collections.deque()
+        self._hi: collections.deque[Message] = collections.deque()
         self._nbytes = 0
         self._cond = threading.Condition(threading.Lock())
         self._closed = False
@@ -715,6 +785,8 @@ class BoundedInbox:
         #: messages discarded: evicted oldest, or oversized
         self.dropped = 0
         self.oversized = 0
+        #: of ``dropped``, those evicted from the priority lane
+        self.dropped_priority = 0
 
     # --- producer side -----------------------------------------------------------------------
     def on_sample(self, sample: zenoh.Sample) -> None:
@@ -728,6 +800,7 @@ class BoundedInbox:
     def put(self, key: str, payload: bytes) -> None:
         msg = Message(key, payload, time.monotonic(), time.time())
         n = len(payload)
+        hi = self._priority is not None and bool(self._priority(key))
         with self._cond:
             self.received += 1
             if self._closed:
@@ -737,39 +810,50 @@ class BoundedInbox:
                 self.dropped += 1
                 self.oversized += 1
                 return
-            q = self._q
-            while q and (len(q) >= self.capacity or self._nbytes + n > self.max_bytes):
-                self._nbytes -= len(q.popleft().payload)
-                self.dropped += 1
+            q, cap = (self._hi, self.priority_capacity) if hi else (self._q, self.capacity)
+            while q and len(q) >= cap:
+                self._evict(q)
+            while self._nbytes + n > self.max_bytes and (self._q or self._hi):
+                self._evict(self._q if self._q else self._hi)
             q.append(msg)
             self._nbytes += n
             self._cond.notify()
 
+    def _evict(self, q: collections.deque[Message]) -> None:
+        self._nbytes -= len(q.popleft().payload)
+        self.dropped += 1
+        if q is self._hi:
+            self.dropped_priority += 1
+
     # --- consumer side -----------------------------------------------------------------------
     def get(self, timeout: float) -> Message | None:
-        """The oldest message, waiting at most ``timeout`` seconds; None if none came."""
+        """The oldest message (priority lane first), waiting at most ``timeout`` seconds; None
+        if none came."""
         deadline = time.monotonic() + max(0.0, timeout)
         with self._cond:
-            while not self._q:
+            while not self._q and not self._hi:
                 left = deadline - time.monotonic()
                 if left <= 0 or self._closed:
                     return None
                 self._cond.wait(left)
-            msg = self._q.popleft()
+            msg = (self._hi or self._q).popleft()
             self._nbytes -= len(msg.payload)
             return msg
 
     def drain(self, max_items: int | None = None) -> list[Message]:
-        """Everything queued now (oldest first, at most ``max_items``), without waiting."""
+        """Everything queued now (priority lane first, then oldest first, at most
+        ``max_items``), without waiting."""
         with self._cond:
-            k = len(self._q) if max_items is None else min(max_items, len(self._q))
-            out = [self._q.popleft() for _ in range(k)]
+            out: list[Message] = []
+            for q in (self._hi, self._q):
+                k = len(q) if max_items is None else min(max_items - len(out), len(q))
+                out += [q.popleft() for _ in range(k)]
             self._nbytes -= sum(len(m.payload) for m in out)
             return out
 
     def __len__(self) -> int:
         with self._cond:
-            return len(self._q)
+            return len(self._q) + len(self._hi)
 
     @property
     def nbytes(self) -> int:

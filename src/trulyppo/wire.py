@@ -43,6 +43,8 @@ from trulyppo.chunk import Chunk, WeightsMessage
 __all__ = [
     "ACTION_BOX",
     "ACTION_DISCRETE",
+    "DEFAULT_MAX_ABS",
+    "ENV_ERROR_REASONS",
     "KIND_CHUNK",
     "KIND_HEARTBEAT",
     "KIND_HELLO",
@@ -64,7 +66,8 @@ __all__ = [
 ]
 
 #: Bumped on any change a decoder of the previous version would not accept (see docs/wire.md).
-SCHEMA_VERSION: Final = 1
+#: 2: chunks carry a per-sample validity mask (``valid``) and env error counts (``env_errors``).
+SCHEMA_VERSION: Final = 2
 
 # ------------------------------------------------------------------------------------------------
 # Field names: defined once, used by the encoders, the decoders and the tests.
@@ -95,6 +98,8 @@ F_BOOTSTRAP_VALUES: Final = "bootstrap_values"
 F_EPISODE_RETURNS: Final = "episode_returns"
 F_EPISODE_LENGTHS: Final = "episode_lengths"
 F_EPISODE_END_T: Final = "episode_end_t"
+F_VALID: Final = "valid"
+F_ENV_ERRORS: Final = "env_errors"
 # weights
 F_STATE: Final = "state"
 F_OBS_NORM: Final = "obs_norm"
@@ -147,6 +152,7 @@ R_ACTOR_ID: Final = "actor_id"  # not a short printable id (or not the expected 
 R_ENV_IDS: Final = "env_ids"  # negative or duplicate env ids
 R_EPISODE: Final = "episode"  # finished-episode records inconsistent with the done flags
 R_REPLAY: Final = "replay"  # SequenceTracker: seq not newer than the last one seen
+R_MASK: Final = "mask"  # validity mask inconsistent with the done flags / episode boundaries
 
 REASONS: Final = frozenset(
     {
@@ -172,8 +178,18 @@ REASONS: Final = frozenset(
         R_ENV_IDS,
         R_EPISODE,
         R_REPLAY,
+        R_MASK,
     }
 )
+
+#: Why an actor discarded samples (the keys of a chunk's ``env_errors``; a bounded label set):
+#: ``step`` env.step raised, ``reset`` env.reset raised (the env was rebuilt), ``nonfinite`` a
+#: NaN/Inf observation or reward, ``magnitude`` a finite one beyond ``DEFAULT_MAX_ABS``,
+#: ``unstable`` a MuJoCo instability warning (bad qpos/qvel/qacc: the simulator reset itself).
+ENV_ERROR_REASONS: Final = ("step", "reset", "nonfinite", "magnitude", "unstable")
+_ENV_ERROR_SET: Final = frozenset(ENV_ERROR_REASONS)
+#: default bound on every float of a chunk (``ChunkSpec.max_abs``); actors discard beyond it
+DEFAULT_MAX_ABS: Final = 1e6
 
 # ------------------------------------------------------------------------------------------------
 # Limits
@@ -183,7 +199,7 @@ REASONS: Final = frozenset(
 MAX_STR_LEN: Final = 256
 #: longest msgpack array (arrays only carry shapes)
 MAX_NDIM: Final = 8
-#: chunk: top-level map has 23 keys; array maps 3
+#: chunk: top-level map has 25 keys; array maps 3; env_errors at most len(ENV_ERROR_REASONS)
 MAX_CHUNK_MAP_LEN: Final = 32
 #: weights: entries of ``state`` / ``obs_norm`` / ``surrogate_params``
 MAX_WEIGHTS_MAP_LEN: Final = 1024
@@ -284,7 +300,7 @@ class ChunkSpec:
     max_steps: int  # T upper bound (1 <= T <= max_steps)
     max_envs: int  # V upper bound (1 <= V <= max_envs)
     max_bytes: int  # configured maximum message size
-    max_abs: float = 1e6  # |obs|, |reward|, |value|, ... bound
+    max_abs: float = DEFAULT_MAX_ABS  # |obs|, |reward|, |value|, ... bound
     max_policy_version: int | None = None
 
     def __post_init__(self) -> None:
@@ -315,8 +331,9 @@ class ChunkSpec:
         per_step = o + act + self.dist_param_dim + 3  # obs, actions, dist, logp, values, rewards
         per_step += 2 + o  # final_index, final_values, final_obs (K = T*V)
         per_step += 3  # episode returns, lengths, end_t (E = T*V)
-        data = 8 * (tv * per_step + v * (o + 2)) + 2 * tv  # + env_ids, bootstrap; bools
-        return data + 23 * 96 + 4 * (MAX_STR_LEN + 8) + 64
+        data = 8 * (tv * per_step + v * (o + 2)) + 3 * tv  # + env_ids, bootstrap; bools
+        errors = len(ENV_ERROR_REASONS) * 24
+        return data + 25 * 96 + 4 * (MAX_STR_LEN + 8) + errors + 64
 
 
 # ------------------------------------------------------------------------------------------------
@@ -376,6 +393,8 @@ def encode_chunk(chunk: Chunk) -> bytes:
             F_EPISODE_RETURNS: _enc_array(chunk.episode_returns, FLOAT_DTYPES, F_EPISODE_RETURNS),
             F_EPISODE_LENGTHS: _enc_array(chunk.episode_lengths, INT_DTYPES, F_EPISODE_LENGTHS),
             F_EPISODE_END_T: _enc_array(chunk.episode_end_t, INT_DTYPES, F_EPISODE_END_T),
+            F_VALID: _enc_array(chunk.valid, BOOL_DTYPES, F_VALID),
+            F_ENV_ERRORS: {str(k): int(n) for k, n in chunk.env_errors.items()},
         }
     )
 
@@ -677,6 +696,8 @@ _CHUNK_FIELDS: Final = frozenset(
         F_EPISODE_RETURNS,
         F_EPISODE_LENGTHS,
         F_EPISODE_END_T,
+        F_VALID,
+        F_ENV_ERRORS,
     }
 )
 _KINDS_CHUNK: Final = frozenset({KIND_CHUNK})
@@ -812,11 +833,17 @@ def _validate_chunk(
             raise WireError(R_NON_FINITE, f"{F_EPISODE_RETURNS} has NaN or Inf")
         if (np.abs(ep_returns) > max_abs * ep_lengths).any():
             raise WireError(R_MAGNITUDE, f"{F_EPISODE_RETURNS} exceeds max_abs * length")
-    done_per_t = np.count_nonzero(terminated | truncated, axis=1)
+    done = terminated | truncated
+    done_per_t = np.count_nonzero(done, axis=1)
     if n_ep != int(done_per_t.sum()) or not np.array_equal(
         np.bincount(ep_end_t.astype(np.intp), minlength=t_len), done_per_t
     ):
         raise WireError(R_EPISODE, "episode_end_t does not match the terminated|truncated steps")
+
+    valid = arr(F_VALID, BOOL_DTYPES)
+    _expect_shape(valid, F_VALID, tv)
+    _check_mask(valid, done)
+    env_errors = _env_errors(msg[F_ENV_ERRORS], t_len * v_len)
 
     return Chunk(
         run_id=spec.run_id,
@@ -840,7 +867,37 @@ def _validate_chunk(
         episode_returns=ep_returns,
         episode_lengths=ep_lengths,
         episode_end_t=ep_end_t,
+        valid=valid,
+        env_errors=env_errors,
     )
+
+
+def _check_mask(valid: np.ndarray, done: np.ndarray) -> None:
+    """Invalid samples are whole broken episodes: no done flag on an invalid step, and a run of
+    invalid steps starts at t = 0 or right after a done step (so no valid sample's GAE chain can
+    reach into discarded data)."""
+    if valid.all():
+        return
+    invalid = ~valid
+    if (invalid & done).any():
+        raise WireError(R_MASK, "a terminated/truncated step is marked invalid")
+    if (invalid[1:] & valid[:-1] & ~done[:-1]).any():
+        raise WireError(R_MASK, "an invalid run does not start an episode")
+
+
+def _env_errors(value: Any, bound: int) -> dict[str, int]:
+    if type(value) is not dict:
+        raise WireError(R_TYPE, f"{F_ENV_ERRORS} must be a map")
+    out: dict[str, int] = {}
+    for reason, n in value.items():
+        if reason not in _ENV_ERROR_SET:
+            raise WireError(R_TYPE, f"{F_ENV_ERRORS} key {_short(reason)} is not a known reason")
+        if type(n) is not int:
+            raise WireError(R_TYPE, f"{F_ENV_ERRORS} counts must be ints")
+        if not 0 <= n <= bound:
+            raise WireError(R_MAGNITUDE, f"{F_ENV_ERRORS}[{reason}] = {n} outside [0, T*V]")
+        out[reason] = n
+    return out
 
 
 # ------------------------------------------------------------------------------------------------

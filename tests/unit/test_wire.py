@@ -436,7 +436,7 @@ def test_non_str_key(box_chunk: Chunk, key: Any) -> None:
     refused(b"\xde" + struct.pack(">H", n) + body, spec_for(box_chunk), wire.R_MALFORMED)
 
 
-@pytest.mark.parametrize("schema", [2, 0, "1", 1.0, True, None])
+@pytest.mark.parametrize("schema", [1, 3, 0, "2", 2.0, True, None])
 def test_wrong_schema(box_chunk: Chunk, schema: Any) -> None:
     refused(reencode(box_chunk, schema=schema), spec_for(box_chunk), wire.R_SCHEMA)
 
@@ -863,12 +863,91 @@ def test_bad_env_ids(box_chunk: Chunk, env_ids: list[int]) -> None:
     refused(reencode(box_chunk, env_ids=bad), spec_for(box_chunk), wire.R_ENV_IDS)
 
 
+def _broken_chunk() -> Chunk:
+    """env 0 broke at t=4 (its samples 0..4 invalid); env 1 ended an episode at t=2 and broke
+    at t=6 (samples 3..6 invalid, a run right after its done step)."""
+    c = make_chunk(np.random.default_rng(5), t=10, v=2, p_term=0.0, p_trunc=0.0)
+    terminated = np.zeros((10, 2), bool)
+    terminated[2, 1] = True
+    valid = np.ones((10, 2), bool)
+    valid[0:5, 0] = False
+    valid[3:7, 1] = False
+    return dataclasses.replace(
+        c,
+        terminated=terminated,
+        valid=valid,
+        episode_returns=np.array([3.0]),
+        episode_lengths=np.array([30]),
+        episode_end_t=np.array([2]),
+        env_errors={"nonfinite": 1, "step": 1, "unstable": 0},
+    )
+
+
+def test_valid_mask_and_env_errors_round_trip() -> None:
+    chunk = _broken_chunk()
+    out = decode_chunk(encode_chunk(chunk), spec_for(chunk))
+    assert_chunks_equal(chunk, out)
+    assert out.num_valid == 20 - 5 - 4
+    assert dict(out.env_errors) == {"nonfinite": 1, "step": 1, "unstable": 0}
+    # the default: every sample valid, no errors
+    c = make_chunk(np.random.default_rng(6), t=4, v=3)
+    assert c.valid.shape == (4, 3)
+    assert c.valid.all()
+    assert c.num_valid == 12
+    assert decode_chunk(encode_chunk(c), spec_for(c)).env_errors == {}
+
+
+def test_valid_mask_rules() -> None:
+    chunk = _broken_chunk()
+    spec = spec_for(chunk)
+    # a done flag on an invalid step
+    valid = chunk.valid.copy()
+    valid[2, 1] = False
+    refused(reencode(chunk, valid=arr_map(valid)), spec, wire.R_MASK)
+    # an invalid run that starts in the middle of an episode
+    valid = np.ones((10, 2), bool)
+    valid[5:7, 0] = False
+    refused(reencode(chunk, valid=arr_map(valid)), spec, wire.R_MASK)
+    # wrong shape / dtype
+    refused(reencode(chunk, valid=arr_map(np.ones((10, 3), bool))), spec, wire.R_SHAPE)
+    refused(reencode(chunk, valid=arr_map(np.ones((10, 2), np.int8))), spec, wire.R_DTYPE)
+    # the whole chunk invalid is fine (an env that breaks on every step)
+    none_valid = dataclasses.replace(
+        chunk,
+        terminated=np.zeros((10, 2), bool),
+        valid=np.zeros((10, 2), bool),
+        episode_returns=np.zeros(0),
+        episode_lengths=np.zeros(0, np.int64),
+        episode_end_t=np.zeros(0, np.int64),
+    )
+    assert decode_chunk(encode_chunk(none_valid), spec).num_valid == 0
+
+
+@pytest.mark.parametrize(
+    ("errors", "reason"),
+    [
+        ([], wire.R_TYPE),
+        ({"bogus": 1}, wire.R_TYPE),
+        ({"step": 1.0}, wire.R_TYPE),
+        ({"step": True}, wire.R_TYPE),
+        ({"step": -1}, wire.R_MAGNITUDE),
+        ({"step": 21}, wire.R_MAGNITUDE),  # > T * V
+        ({"step": {"x": 1}}, wire.R_TYPE),
+    ],
+)
+def test_env_errors_validation(errors: Any, reason: str) -> None:
+    chunk = _broken_chunk()
+    refused(reencode(chunk, env_errors=errors), spec_for(chunk), reason)
+
+
 def test_random_field_replacement_is_refused_with_a_reason(box_chunk: Chunk) -> None:
     """Replacing any field with junk values is refused (a quick sweep over all fields)."""
     spec = spec_for(box_chunk)
     junk: list[Any] = [None, -1, 2**64 - 1, 1.5, "x/y", b"x", [], {}, [1, [2]], {"a": 1}]
     for field in wire._CHUNK_FIELDS:
         for value in junk:
+            if field == wire.F_ENV_ERRORS and value == {}:
+                continue  # an empty error map is the normal, valid case
             data = reencode(box_chunk, **{field: value})
             with pytest.raises(WireError) as info:
                 decode_chunk(data, spec)
@@ -906,6 +985,8 @@ def _fuzz_bases() -> list[tuple[bytes, ChunkSpec]]:
             seq=i,
         )
         out.append((encode_chunk(c), spec_for(c, max_steps=8, max_envs=2, max_bytes=1 << 16)))
+    broken = _broken_chunk()
+    out.append((encode_chunk(broken), spec_for(broken, max_steps=10, max_bytes=1 << 16)))
     return out
 
 
@@ -1110,7 +1191,7 @@ def test_weights_validation() -> None:
     weights_refused(variant(mode="a b"), wire.R_TYPE)
     weights_refused(variant(mode=None), wire.R_TYPE)
     weights_refused(variant(policy_version=-1), wire.R_POLICY_VERSION)
-    weights_refused(variant(schema=2), wire.R_SCHEMA)
+    weights_refused(variant(schema=1), wire.R_SCHEMA)
     weights_refused(variant(extra=1), wire.R_UNKNOWN_FIELD)
     many = {f"p{i}": arr_map(np.zeros(1)) for i in range(wire.MAX_WEIGHTS_MAP_LEN + 1)}
     weights_refused(variant(state=many), wire.R_LENGTH)
@@ -1292,8 +1373,8 @@ def test_doc_example_matches_encoder() -> None:
         episode_end_t=np.array([1]),
     )
     data = encode_chunk(chunk)
-    assert len(data) == 932
-    assert data.startswith(bytes.fromhex("de0017a46b696e64a56368756e6ba6736368656d6101"))
+    assert len(data) == 979
+    assert data.startswith(bytes.fromhex("de0019a46b696e64a56368756e6ba6736368656d6102"))
     spec = ChunkSpec(
         run_id="demo",
         obs_dim=2,
@@ -1305,4 +1386,4 @@ def test_doc_example_matches_encoder() -> None:
         max_bytes=4096,
     )
     assert_chunks_equal(chunk, decode_chunk(data, spec))
-    assert "932 bytes" in DOC.read_text()
+    assert "979 bytes" in DOC.read_text()

@@ -10,6 +10,18 @@ joiner (restart, standalone) asks the learner's queryable for the current weight
 In sync mode the actor collects exactly one chunk per policy version and then waits for the
 next version (bounded waits, re-asking the queryable in case a publication was missed); in async
 mode it never waits.
+
+Faults:
+- Liveness: a heartbeat every ``heartbeat_interval`` (a ``hello`` first). The heartbeat thread
+  withholds them while the main loop has made no progress (no env step, no wait poll) for
+  ``STALL_S``, so a loop wedged in a simulator looks hung to the learner, which restarts it.
+- Lost chunks (sync): a chunk published while the link was down is gone (Zenoh does not store
+  and forward), and the learner would wait for it. So when no newer version comes although the
+  link dropped after the chunk was sent (and is back for ``RESEND_GRACE_S``), or after
+  ``resend_after`` (4x the longest wait seen so far, at least ``RESEND_MIN_S``), the actor
+  collects one more chunk under the same version; the learner keeps the first it gets per
+  version and counts any other as stale.
+- The link itself: losing and regaining the router/learner is logged with its duration.
 """
 
 from __future__ import annotations
@@ -19,6 +31,7 @@ import os
 import secrets
 import threading
 import time
+from collections import deque
 from typing import Any
 
 from trulyppo import pin_threads, transport, wire
@@ -27,14 +40,28 @@ from trulyppo.rollout import Collector
 
 log = logging.getLogger("trulyppo.actor")
 
+#: the main loop silent this long: stop heartbeating (the learner then declares us hung)
+STALL_S = 15.0
+#: sync: re-collect once the link is back this long and still no newer version came
+RESEND_GRACE_S = 2.0
+#: sync: re-collect after waiting at least this long for a newer version (with the link up)
+RESEND_MIN_S = 60.0
+
 
 class ActorLoop:
     """Collect -> encode -> publish, swapping weights between chunks."""
 
-    def __init__(self, settings: ActorSettings, incarnation: str | None = None):
+    def __init__(
+        self,
+        settings: ActorSettings,
+        incarnation: str | None = None,
+        idle_timeout: float | None = None,
+    ):
         pin_threads()  # one process per core's worth of work: no BLAS/torch thread pools
         self.s = settings
         self.actor_id = f"{settings.name}.{incarnation or secrets.token_hex(3)}"
+        #: stop when no new weights came for this long (None: never; standalone actors set it)
+        self.idle_timeout = idle_timeout
         self.spec = settings.spec()
         self.max_bytes = int(settings.zenoh.get("max_message_bytes", 16 << 20))
         self.collector = Collector(
@@ -62,6 +89,18 @@ class ActorLoop:
         self.weights_sub = transport.subscribe(self.session, self.weights_key, self.weights_inbox)
         self.version = -1
         self.chunks_sent = 0
+        #: sync: extra chunks collected because the learner seemed to have lost one
+        self.resends = 0
+        #: seconds between sending a chunk and receiving the next version (recent ones)
+        self._waits: deque[float] = deque(maxlen=16)
+        self._progress = time.perf_counter()
+        #: the main loop runs (before ``run()`` an idle process is not a stalled one)
+        self._running = False
+        self._linked = True
+        self._link_lost_at = 0.0
+        self._linked_since = time.monotonic()
+        #: ``chunks_sent`` when the link was last seen down
+        self._lost_after_chunk = -1
         self._stop = threading.Event()
         self._hb = threading.Thread(target=self._heartbeat, name="heartbeat", daemon=True)
         self._hb.start()
@@ -92,6 +131,7 @@ class ActorLoop:
         """Block (bounded polls) until weights newer than ``newer_than`` are installed."""
         deadline = float("inf") if timeout is None else time.monotonic() + timeout
         while not self._stop.is_set() and time.monotonic() < deadline:
+            self._tick()
             msg = self.weights_inbox.get(self.s.weights_poll)
             if msg is not None and self._install(msg.payload) and self.version > newer_than:
                 return True
@@ -107,6 +147,77 @@ class ActorLoop:
         if msg is not None:
             self._install(msg.payload)
 
+    # --- link and progress ---------------------------------------------------------------
+    def _tick(self) -> None:
+        """The main loop is alive; notice link losses and recoveries."""
+        self._progress = time.perf_counter()
+        try:
+            info = self.session.info
+            linked = bool(info.routers_zid() or info.peers_zid())
+        except Exception:  # a closed session
+            linked = False
+        now = time.monotonic()
+        if not linked:
+            self._lost_after_chunk = self.chunks_sent
+        if linked != self._linked:
+            self._linked = linked
+            if linked:
+                self._linked_since = now
+                log.warning(
+                    "%s: reconnected to %s after %.1f s",
+                    self.actor_id,
+                    ", ".join(self.zsettings.connect) or "the network",
+                    now - self._link_lost_at,
+                )
+            else:
+                self._link_lost_at = now
+                log.warning(
+                    "%s: lost the connection to %s; Zenoh keeps retrying (chunks published "
+                    "meanwhile are lost)",
+                    self.actor_id,
+                    ", ".join(self.zsettings.connect) or "the network",
+                )
+
+    def _await_next_version(self) -> str:
+        """Sync: wait for a version newer than the last chunk's. Returns ``"new"``, ``"stop"``
+        or ``"resend"`` (the learner probably never got our chunk: collect another)."""
+        waited_from = time.monotonic()
+        sent_version = self.collector.policy_version
+        resend_after = max(RESEND_MIN_S, 4.0 * max(self._waits, default=0.0))
+        while not self._stop.is_set():
+            if self.wait_for_weights(sent_version, timeout=self.s.weights_poll):
+                self._waits.append(time.monotonic() - waited_from)
+                return "new"
+            now = time.monotonic()
+            waited = now - waited_from
+            if self.idle_timeout is not None and waited > self.idle_timeout:
+                log.warning(
+                    "%s: no new weights for %.0f s; is the learner gone? stopping",
+                    self.actor_id,
+                    waited,
+                )
+                return "stop"
+            lost_since_put = self._lost_after_chunk == self.chunks_sent
+            if self._linked and lost_since_put and now - self._linked_since >= RESEND_GRACE_S:
+                why = "the link dropped after it was sent"
+                break
+            if self._linked and waited > resend_after:
+                why = f"no newer version after {waited:.0f} s"
+                break
+        else:
+            return "stop"
+        self.resends += 1
+        self._lost_after_chunk = -1
+        log.warning(
+            "%s: chunk %d (v%d) was probably lost (%s); collecting another one under v%d",
+            self.actor_id,
+            self.chunks_sent - 1,
+            sent_version,
+            why,
+            sent_version,
+        )
+        return "resend"
+
     # --- main loop -----------------------------------------------------------------------
     def run(self, max_chunks: int = 0) -> dict[str, Any]:
         """Collect until stopped (or ``max_chunks``); returns counters."""
@@ -117,34 +228,71 @@ class ActorLoop:
             list(self.s.env_ids),
             self.s.mode,
         )
-        self.wait_for_weights(-1)
+        self._progress = time.perf_counter()
+        self._running = True
+        try:
+            self._loop(max_chunks)
+        finally:
+            self._running = False
+        return self._result()
+
+    def _loop(self, max_chunks: int) -> None:
+        self._send_control(wire.KIND_HELLO)
+        if not self.wait_for_weights(-1, timeout=self.idle_timeout):
+            return
         while not self._stop.is_set():
             if self.s.mode == "sync":
-                if self.chunks_sent and not self.wait_for_weights(self.collector.policy_version):
+                if self.chunks_sent and self._await_next_version() == "stop":
                     break
             else:
                 self._take_latest()
+            self._tick()
             chunk = self.collector.collect()
+            self._progress = time.perf_counter()
             self.traj_pub.put(wire.encode_chunk(chunk))
             self.chunks_sent += 1
+            self._tick()
             if max_chunks and self.chunks_sent >= max_chunks:
                 break
-        return {"actor_id": self.actor_id, "chunks": self.chunks_sent, "version": self.version}
+
+    def _result(self) -> dict[str, Any]:
+        return {
+            "actor_id": self.actor_id,
+            "chunks": self.chunks_sent,
+            "version": self.version,
+            "resends": self.resends,
+            "env_errors": dict(self.collector.errors_total),
+        }
+
+    def _send_control(self, kind: str) -> None:
+        msg = wire.ControlMessage(
+            kind=kind,
+            run_id=self.s.run_id,
+            actor_id=self.actor_id,
+            pid=os.getpid(),
+            policy_version=self.version,
+            time=time.time(),
+        )
+        try:
+            self.hb_pub.put(wire.encode_control(msg))
+        except Exception as e:  # a closed session at shutdown
+            log.debug("%s failed: %s", kind, e)
 
     def _heartbeat(self) -> None:
+        stalled = False
         while not self._stop.wait(self.s.heartbeat_interval):
-            msg = wire.ControlMessage(
-                kind=wire.KIND_HEARTBEAT,
-                run_id=self.s.run_id,
-                actor_id=self.actor_id,
-                pid=os.getpid(),
-                policy_version=self.version,
-                time=time.time(),
-            )
-            try:
-                self.hb_pub.put(wire.encode_control(msg))
-            except Exception as e:  # a closed session at shutdown
-                log.debug("heartbeat failed: %s", e)
+            idle = time.perf_counter() - max(self._progress, self.collector.progress)
+            if self._running and idle > STALL_S:
+                if not stalled:
+                    log.warning(
+                        "%s: main loop stalled for %.0f s; withholding heartbeats",
+                        self.actor_id,
+                        idle,
+                    )
+                stalled = True
+                continue
+            stalled = False
+            self._send_control(wire.KIND_HEARTBEAT)
 
     def stop(self) -> None:
         self._stop.set()

@@ -40,12 +40,21 @@ def run_standalone(args: argparse.Namespace) -> int:
     if not connect and not args.zenoh_config:
         sys.stderr.write("trulyppo: error: give --connect tcp/HOST:PORT or --zenoh-config FILE\n")
         return 2
+    user, password = transport.credentials(
+        getattr(args, "zenoh_user", None), getattr(args, "zenoh_password_file", None)
+    )
     zs = transport.ZenohSettings(
         mode="client",
         listen=(),
         connect=connect,
         config_file=args.zenoh_config,
         connect_timeout_s=min(10.0, max(1.0, float(args.join_timeout))),
+        username=user,
+        password=password,
+        tls_root_ca=getattr(args, "zenoh_tls_ca", None),
+        tls_cert=getattr(args, "zenoh_tls_cert", None),
+        tls_key=getattr(args, "zenoh_tls_key", None),
+        tls_enable_mtls=bool(getattr(args, "zenoh_mtls", False)),
     )
     session = transport.open_session(zs)
     try:
@@ -88,7 +97,8 @@ def run_standalone(args: argparse.Namespace) -> int:
         mode=msg.mode,
         zenoh=zs.to_dict(),
     )
-    loop = ActorLoop(settings)
+    idle = float(getattr(args, "idle_timeout", 0.0) or 0.0)
+    loop = ActorLoop(settings, idle_timeout=idle if idle > 0 else None)
 
     def _stop(signum: int, _frame: Any) -> None:
         log.info("signal %d: stopping after this chunk", signum)
@@ -100,8 +110,9 @@ def run_standalone(args: argparse.Namespace) -> int:
         result = loop.run(args.max_chunks)
     finally:
         loop.close()
+    errors = ", ".join(f"{k} {v}" for k, v in sorted(result["env_errors"].items())) or "none"
     print(
         f"actor {result['actor_id']}: sent {result['chunks']} chunks, "
-        f"last policy version {result['version']}"
+        f"last policy version {result['version']}; env errors: {errors}"
     )
     return 0

@@ -6,10 +6,18 @@ rewards by the running std of the discounted return, GAE per env stream, normali
 over the whole batch, run E x M minibatch steps with the selected surrogate, measure the
 diagnostics with the final parameters, adapt ppo-penalty's beta, then fold the batch's raw
 observations into the normaliser that ships with the next version.
+
+Samples an actor marked invalid (``Chunk.valid``: the episode its env broke) never reach the
+batch, the advantage normalisation, the reward scaler's statistics or the observation
+normaliser; GAE is cut at them. A chunk with ``seq == 0`` comes from a fresh collector (new run
+or restarted actor): its envs' running discounted returns are forgotten, and since GAE runs per
+chunk (each chunk's tail bootstraps from its own ``bootstrap_values``), no advantage ever chains
+across chunks, so none can chain across an actor's incarnations.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections import deque
@@ -25,7 +33,7 @@ from trulyppo.chunk import Chunk, WeightsMessage
 from trulyppo.config import TrainConfig
 from trulyppo.envs import probe_env
 from trulyppo.gae import gae, normalize_advantages
-from trulyppo.normalize import RewardScaler, RunningMeanStd, normalize_obs
+from trulyppo.normalize import EPS, RewardScaler, RunningMeanStd, normalize_obs
 from trulyppo.policy import ActorCritic, PolicySpec
 from trulyppo.surrogates import make_surrogate
 from trulyppo.update import Batch, UpdateSettings, UpdateStats, make_updater
@@ -47,6 +55,8 @@ class UpdateResult:
     episodes: list[tuple[int, float, int]]
     #: policy lag of each chunk of the batch, in versions
     lags: np.ndarray
+    #: env errors reported in the batch's chunks, by reason
+    env_errors: dict[str, int]
 
 
 def policy_spec(cfg: TrainConfig) -> PolicySpec:
@@ -139,30 +149,39 @@ class Learner:
             norm = self.norm_history[c.policy_version]
             obs = normalize_obs(c.obs, norm) if cfg.normalize_obs else c.obs
             dones = c.terminated | c.truncated
-            rewards = (
-                self.reward_scaler.scale(c.rewards, dones, c.env_ids)
-                if cfg.normalize_reward
-                else c.rewards
-            )
+            all_valid = bool(c.valid.all())
+            if not cfg.normalize_reward:
+                rewards = c.rewards
+            elif all_valid:
+                rewards = self.reward_scaler.scale(c.rewards, dones, c.env_ids)
+            else:
+                rewards = _scale_masked(self.reward_scaler, c.rewards, dones, c.valid, c.env_ids)
             final_values = np.zeros((T, V))
             final_values.reshape(-1)[c.final_index] = c.final_values
+            # an invalid step ends its (discarded) episode: no value flows back across it
+            terminated = c.terminated if all_valid else (c.terminated | ~c.valid)
             adv, ret = gae(
                 rewards,
                 c.values,
-                c.terminated,
+                terminated,
                 c.truncated,
                 final_values,
                 c.bootstrap_values,
                 cfg.gamma,
                 cfg.gae_lambda,
             )
-            parts["obs"].append(obs.reshape(T * V, -1))
-            parts["act"].append(c.actions.reshape(T * V, *c.actions.shape[2:]))
-            parts["logp"].append(c.logp.reshape(-1))
-            parts["dist"].append(c.dist_params.reshape(T * V, -1))
-            parts["val"].append(c.values.reshape(-1))
-            parts["ret"].append(ret.reshape(-1))
-            parts["adv"].append(adv.reshape(-1))
+            keep = None if all_valid else c.valid.reshape(-1)
+
+            def take(a: np.ndarray, keep: np.ndarray | None = keep) -> np.ndarray:
+                return a if keep is None else a[keep]
+
+            parts["obs"].append(take(obs.reshape(T * V, -1)))
+            parts["act"].append(take(c.actions.reshape(T * V, *c.actions.shape[2:])))
+            parts["logp"].append(take(c.logp.reshape(-1)))
+            parts["dist"].append(take(c.dist_params.reshape(T * V, -1)))
+            parts["val"].append(take(c.values.reshape(-1)))
+            parts["ret"].append(take(ret.reshape(-1)))
+            parts["adv"].append(take(adv.reshape(-1)))
             for r, n, t in zip(c.episode_returns, c.episode_lengths, c.episode_end_t, strict=True):
                 episodes.append((self.env_steps + (int(t) + 1) * total_envs, float(r), int(n)))
         adv = np.concatenate(parts["adv"])
@@ -173,25 +192,38 @@ class Learner:
             dist_old=np.concatenate(parts["dist"]),
             values_old=np.concatenate(parts["val"]),
             returns=np.concatenate(parts["ret"]),
-            adv=normalize_advantages(adv),
+            adv=normalize_advantages(adv) if adv.size else adv,  # all invalid: skipped
         )
         episodes.sort()
         return batch, episodes
 
     def train_on(self, chunks: Sequence[Chunk]) -> UpdateResult:
-        """One update on these chunks."""
+        """One update on these chunks.
+
+        With fewer valid samples than minibatches (every env of the batch broke) the optimiser
+        step is skipped, but the version still advances so sync actors are released; the record
+        then has ``skipped: true`` and no optimisation statistics.
+        """
         if not chunks:
             raise ValueError("train_on needs at least one chunk")
         self._anneal()
         batch, episodes = self.make_batch(chunks)
         lags = np.array([self.version - c.policy_version for c in chunks], np.float64)
+        env_errors: dict[str, int] = {}
+        for c in chunks:
+            for reason, n in c.env_errors.items():
+                env_errors[reason] = env_errors.get(reason, 0) + int(n)
+        invalid = sum(c.env_steps - c.num_valid for c in chunks)
+        skipped = len(batch) < self.cfg.minibatches
         t0 = time.perf_counter()
-        stats = self.updater.update(batch, self.surrogate, self.rng)
+        stats = None if skipped else self.updater.update(batch, self.surrogate, self.rng)
         update_seconds = time.perf_counter() - t0
-        self.surrogate.after_update(stats.kl_mean)
+        if stats is not None:
+            self.surrogate.after_update(stats.kl_mean)
         if self.cfg.normalize_obs:
             for c in chunks:
-                self.obs_rms.update(c.obs.reshape(-1, self.spec.obs_dim))
+                flat = c.obs.reshape(-1, self.spec.obs_dim)
+                self.obs_rms.update(flat if c.valid.all() else flat[c.valid.reshape(-1)])
         self.version += 1
         self.norm_history[self.version] = self.obs_rms.state()
         for v in [v for v in self.norm_history if v < self.version - self.cfg.max_policy_lag - 1]:
@@ -203,7 +235,7 @@ class Learner:
         rec: dict[str, Any] = {
             "update": self.updates,
             "env_steps": self.env_steps,
-            **stats.record(),
+            **(stats.record() if stats is not None else {"skipped": True}),
             "episode_return_mean": self.recent_mean(),
             "episodes": self.episodes,
             "policy_version": self.version,
@@ -213,11 +245,17 @@ class Learner:
             # chunks from actors the learner did not start (``trulyppo actor``)
             "external_chunks": sum(not c.actor_id.startswith(MANAGED_PREFIXES) for c in chunks),
             "update_seconds": update_seconds,
+            "samples": len(batch),
+            # samples of broken episodes the actors discarded, and the env errors behind them
+            "invalid_samples": invalid,
+            "env_errors": sum(env_errors.values()),
         }
         params = self.surrogate.params
         if self.surrogate.name == "ppo-penalty":
             rec["beta"] = float(params["beta"])
-        return UpdateResult(stats, rec, episodes, lags)
+        if stats is None:
+            stats = _skipped_stats()
+        return UpdateResult(stats, rec, episodes, lags, env_errors)
 
     # --- checkpoint state --------------------------------------------------------------------
     def state(self) -> dict[str, Any]:
@@ -252,6 +290,42 @@ class Learner:
         self.episodes = int(st["episodes"])
         self.recent_returns = deque((float(x) for x in st["recent_returns"]), maxlen=10)
         self.rng.bit_generator.state = _rng_state_from_plain(st["rng"])
+
+
+def _scale_masked(
+    scaler: RewardScaler,
+    rewards: np.ndarray,
+    dones: np.ndarray,
+    valid: np.ndarray,
+    env_ids: np.ndarray,
+) -> np.ndarray:
+    """``RewardScaler.scale`` for a chunk with invalid samples: they neither feed the return
+    statistics nor carry a running return across them (a broken episode ends where it broke)."""
+    rewards = np.asarray(rewards, np.float64)
+    T = rewards.shape[0]
+    ret = np.array([scaler.returns.get(int(e), 0.0) for e in env_ids], np.float64)
+    ret[~valid[0]] = 0.0  # the episode carried over from the previous chunk is the broken one
+    seen = np.empty_like(rewards)
+    ends = dones | ~valid
+    for t in range(T):
+        ret = ret * scaler.gamma + np.where(valid[t], rewards[t], 0.0)
+        seen[t] = ret
+        ret = np.where(ends[t], 0.0, ret)
+    for i, e in enumerate(env_ids):
+        scaler.returns[int(e)] = float(ret[i])
+    scaler.rms.update(seen[valid])
+    return np.clip(rewards / np.sqrt(scaler.rms.var + EPS), -scaler.clip, scaler.clip)
+
+
+def _skipped_stats() -> UpdateStats:
+    """Statistics of an update that did not run: every required field NaN (never logged)."""
+    required = [
+        f.name
+        for f in dataclasses.fields(UpdateStats)
+        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+    ]
+    values: dict[str, Any] = dict.fromkeys(required, math.nan)
+    return UpdateStats(**values)
 
 
 def _rng_state_to_plain(rng: np.random.Generator) -> dict[str, Any]:

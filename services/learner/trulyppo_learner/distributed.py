@@ -5,19 +5,45 @@ Ray only places and restarts the actor processes; experience and weights travel 
 loopback by default) or connects to routers (``--zenoh-connect``); actors connect to it.
 
 Batches (``collect``):
-- sync: exactly the chunks produced under the current policy version: one from every Ray
+- sync: exactly the chunks produced under the current policy version: one from every live Ray
   actor slot, plus any external (``trulyppo actor``) chunk of that version that arrived by then.
-  Older chunks are counted stale and dropped; newer ones cannot exist and are rejected.
+  Older chunks are counted stale and dropped; newer ones cannot exist and are rejected. A slot
+  that is *down* (crashed and restarting, hung, or starting again after a crash) is waited for
+  at most ``sync_wait`` seconds after the first chunk of the version arrived; then the batch is
+  completed by the live actors and the slot is counted as left out (``actors_left_out``). If
+  the slot comes back within the window it is waited for like any live one.
 - async: the freshest chunks until the batch size is reached; chunks more than
   ``max_policy_lag`` versions old are dropped and counted; the inbox drops its oldest when full.
 Everything received is decoded and validated before it can reach a batch; a rejected message is
 counted by reason and logged (rate-limited), never fatal.
+
+Actor health (each slot is one Ray actor):
+- a crash (the process dies, ``run()`` raises or returns) is restarted: Ray restarts the process
+  (``max_restarts = actor_max_restarts``) and the learner re-issues ``run()`` after a back-off of
+  ``restart_backoff * 2**(n-1)`` seconds (capped at ``restart_backoff_max``) for the n-th
+  restart, so a crash loop cannot spin; after ``actor_max_restarts`` restarts the slot is given
+  up and the run goes on without it (every slot gone is fatal).
+- a hang (the process alive but silent: no heartbeat, which actors also withhold when their
+  main loop stalls) for ``heartbeat_timeout`` seconds is treated as a crash: the learner
+  ``ray.kill``s the process (Ray restarts it) and ignores whatever that incarnation sends later.
+  Hang detection pauses while the learner has no router (client mode) and for one timeout after
+  it reconnects, and while every live actor went silent at once (a transport problem, not two
+  hangs).
+- each new incarnation has a new actor id, opens its own session, fetches the current weights
+  from the queryable and starts its envs from their seeds (``seq`` 0: the learner forgets the
+  envs' running returns; its half-finished episodes are never stitched to the old ones).
+
+Transport health: ``trulyppo_transport_degraded`` is 1 while the learner has no router (client
+mode) or while every live actor has been silent for ``DEGRADED_AFTER_S``; transitions are
+logged with the outage's duration.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import os
+import re
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -33,6 +59,11 @@ from trulyppo_learner.core import policy_spec
 log = logging.getLogger("trulyppo.learner")
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+#: every live actor silent for this long means the transport, not the actors, is in trouble
+DEGRADED_AFTER_S = 3.0
+#: how often the learner looks at heartbeats, Ray and the link while it waits for chunks
+POLL_PERIOD_S = 0.2
+_SLOT_RE = re.compile(r"actor-(\d{1,6})\.[A-Za-z0-9]{1,16}")
 
 
 @dataclass(frozen=True)
@@ -51,20 +82,60 @@ class RuntimeOptions:
     actor_timeout: float = 60.0
     #: largest accepted message in bytes
     max_message_bytes: int = 16 << 20
-    #: times Ray restarts a dead actor process
+    #: times Ray restarts a dead actor process (and the learner re-runs a failed slot)
     actor_max_restarts: int = 3
-    #: inbox capacity in messages (async: drop-oldest beyond this)
+    #: first back-off before a crashed slot is run again; doubles per restart up to the max
+    restart_backoff: float = 1.0
+    restart_backoff_max: float = 30.0
+    #: an actor silent (no heartbeat, no chunk) this long is hung and is restarted
+    heartbeat_timeout: float = 10.0
+    #: sync: how long a batch waits for actors that are down, after its first chunk arrived
+    sync_wait: float = 10.0
+    #: inbox capacity in messages, per lane (the learner's own actors, everyone else); async:
+    #: drop-oldest beyond this
     inbox_capacity: int = 64
     #: CPUs each actor asks Ray for (None: 1, or less when there are more actors than CPUs)
     actor_num_cpus: float | None = None
-    #: Zenoh user/password for both sides (optional)
+    #: Zenoh user/password of the learner (optional)
     zenoh_username: str | None = None
     zenoh_password: str | None = field(default=None, repr=False)
+    #: ... and of the Ray actors it starts (None: the learner's own; a separate user lets the
+    #: router's access control tell actors from the learner, see deploy/zenoh/acl.json5)
+    zenoh_actor_username: str | None = None
+    zenoh_actor_password: str | None = field(default=None, repr=False)
+    #: listening learner (peer mode): ``user:password`` lines it accepts
+    zenoh_auth_dictionary: str | None = None
+    #: TLS: CA of the other side; this side's certificate/key (listening, or mTLS clients)
+    zenoh_tls_root_ca: str | None = None
+    zenoh_tls_cert: str | None = None
+    zenoh_tls_key: str | None = None
+    zenoh_mtls: bool = False
+
+    def __post_init__(self) -> None:
+        if self.actor_max_restarts < 0:
+            raise ValueError("actor_max_restarts must be >= 0")
+        for name in ("restart_backoff", "heartbeat_timeout", "actor_timeout"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0")
+        if not self.restart_backoff_max >= self.restart_backoff:
+            raise ValueError("restart_backoff_max must be >= restart_backoff")
+        if not self.sync_wait >= 0:
+            raise ValueError("sync_wait must be >= 0")
 
 
 def runtime_options_from_args(args: Any) -> RuntimeOptions:
     listen = tuple(args.zenoh_listen or (DEFAULT_LISTEN,))
     connect = tuple(args.zenoh_connect or ())
+    user, password = transport.credentials(
+        getattr(args, "zenoh_user", None), getattr(args, "zenoh_password_file", None)
+    )
+    actor_user, actor_password = transport.credentials(
+        getattr(args, "zenoh_actor_user", None),
+        getattr(args, "zenoh_actor_password_file", None),
+        user_env=transport.ACTOR_USER_ENV,
+        password_env=transport.ACTOR_PASSWORD_ENV,
+        flags="--zenoh-actor-user / --zenoh-actor-password-file",
+    )
     return RuntimeOptions(
         zenoh_listen=() if connect and not args.zenoh_listen else listen,
         zenoh_connect=connect,
@@ -73,8 +144,17 @@ def runtime_options_from_args(args: Any) -> RuntimeOptions:
         actor_timeout=float(args.actor_timeout),
         max_message_bytes=int(args.max_message_mb * (1 << 20)),
         actor_max_restarts=int(getattr(args, "actor_max_restarts", 3)),
-        zenoh_username=os.environ.get("TRULYPPO_ZENOH_USER"),
-        zenoh_password=os.environ.get("TRULYPPO_ZENOH_PASSWORD"),
+        heartbeat_timeout=float(getattr(args, "heartbeat_timeout", 10.0)),
+        sync_wait=float(getattr(args, "sync_wait", 10.0)),
+        zenoh_username=user,
+        zenoh_password=password,
+        zenoh_actor_username=actor_user,
+        zenoh_actor_password=actor_password,
+        zenoh_auth_dictionary=getattr(args, "zenoh_auth_dictionary", None),
+        zenoh_tls_root_ca=getattr(args, "zenoh_tls_ca", None),
+        zenoh_tls_cert=getattr(args, "zenoh_tls_cert", None),
+        zenoh_tls_key=getattr(args, "zenoh_tls_key", None),
+        zenoh_mtls=bool(getattr(args, "zenoh_mtls", False)),
     )
 
 
@@ -97,18 +177,45 @@ class _RateLimitedLog:
             self.suppressed[reason] = self.suppressed.get(reason, 0) + 1
 
 
+#: slot states
+STARTING = "starting"  # run() issued, no sign of life from this incarnation yet
+UP = "up"  # heartbeats or chunks from the current incarnation
+RESTARTING = "restarting"  # crashed; run() is re-issued when the back-off ends
+HUNG = "hung"  # silent past the heartbeat timeout; killed, waiting for Ray to restart it
+DEAD = "dead"  # restarts exhausted: the run goes on without it
+
+
 @dataclass
 class _Slot:
-    """One Ray actor slot: its handle, its running ``run()`` call, its envs."""
+    """One Ray actor slot: its handle, its running ``run()`` call, its envs, its health."""
 
     index: int
     env_ids: tuple[int, ...]
     handle: Any
+    #: the pending ``run()`` call (None while a restart back-off runs)
     run_ref: Any
+    state: str = STARTING
     restarts: int = 0
-    dead: bool = False
+    #: monotonic time the slot went down (None: it never did since it was last up)
+    down_since: float | None = None
+    #: monotonic time the back-off ends (then a ``ping`` probes the process, then ``run()``)
+    restart_at: float = 0.0
+    #: the pending ``ping()`` that tells when a restarted process accepts calls
+    probe_ref: Any = None
+    #: monotonic time ``run()`` was (re)issued
+    started_at: float = field(default_factory=time.monotonic)
+    #: actor id of the current incarnation (``actor-<i>.<token>``), once seen
     incarnation: str | None = None
+    #: incarnations declared dead: anything they still send is ignored
+    lost: set[str] = field(default_factory=set)
+    #: monotonic time of the last heartbeat/chunk of the current incarnation (0: none yet)
+    last_alive: float = 0.0
+    #: Unix time of the last accepted chunk (for the liveness metrics)
     last_chunk: float = field(default_factory=time.time)
+
+    @property
+    def dead(self) -> bool:
+        return self.state == DEAD
 
 
 class DistributedRuntime:
@@ -128,6 +235,8 @@ class DistributedRuntime:
         self.opts = opts
         self.metrics = metrics
         self.spec = policy_spec(cfg)
+        # the msgpack limits (bin length, element counts) derive from max_bytes, the configured
+        # maximum message size; max_policy_version is passed per collect (the current version)
         self.chunk_spec = wire.ChunkSpec(
             run_id=run_id,
             obs_dim=self.spec.obs_dim,
@@ -147,7 +256,23 @@ class DistributedRuntime:
         self.started_ray = False
         self.session: Any = None
         self.last_chunk_time = time.time()
-        self.stats = {"accepted": 0, "rejected": 0, "stale": 0, "dropped": 0}
+        self.stats = {
+            "accepted": 0,
+            "rejected": 0,
+            "stale": 0,
+            "dropped": 0,
+            "heartbeats": 0,
+            "heartbeats_rejected": 0,
+        }
+        #: sync: slots the last batch went without; restarts issued so far
+        self.left_out = 0
+        self.restarts = 0
+        self.client_mode = bool(opts.zenoh_connect)
+        self.degraded = False
+        self.degraded_since = 0.0
+        self.link_up_at = time.monotonic()
+        self._link_ok = True
+        self._last_poll = -math.inf
 
     # --- setup -------------------------------------------------------------------------------
     def _learner_zenoh(self) -> transport.ZenohSettings:
@@ -159,19 +284,30 @@ class DistributedRuntime:
             config_file=o.zenoh_config,
             username=o.zenoh_username,
             password=o.zenoh_password,
+            auth_dictionary_file=None if o.zenoh_connect else o.zenoh_auth_dictionary,
+            tls_root_ca=o.zenoh_tls_root_ca,
+            tls_cert=o.zenoh_tls_cert,
+            tls_key=o.zenoh_tls_key,
+            tls_enable_mtls=o.zenoh_mtls,
             max_message_bytes=o.max_message_bytes,
         )
 
     def _actor_zenoh(self) -> dict[str, Any]:
         o = self.opts
         connect = o.zenoh_connect or tuple(_reachable(ep) for ep in o.zenoh_listen)
+        own = o.zenoh_actor_username is not None
         return transport.ZenohSettings(
             mode="client",
             listen=(),
             connect=connect,
             config_file=o.zenoh_config,
-            username=o.zenoh_username,
-            password=o.zenoh_password,
+            username=o.zenoh_actor_username if own else o.zenoh_username,
+            password=o.zenoh_actor_password if own else o.zenoh_password,
+            tls_root_ca=o.zenoh_tls_root_ca,
+            # an actor presents a certificate only for mTLS
+            tls_cert=o.zenoh_tls_cert if o.zenoh_mtls else None,
+            tls_key=o.zenoh_tls_key if o.zenoh_mtls else None,
+            tls_enable_mtls=o.zenoh_mtls,
             max_message_bytes=o.max_message_bytes,
         ).to_dict()
 
@@ -186,7 +322,14 @@ class DistributedRuntime:
             "runtime_env": {"env_vars": env_vars},
         }
         if self.opts.ray_address is None:
-            # a local runtime sized so every actor fits; loopback only, no dashboard
+            # a local runtime sized so every actor fits; no dashboard. Its GCS listens on the
+            # node's address, so token authentication is on unless RAY_AUTH_MODE says
+            # otherwise (Ray then keeps a token in ~/.ray/auth_token, mode 600)
+            if os.environ.setdefault("RAY_AUTH_MODE", "token") != "token":
+                log.warning(
+                    "RAY_AUTH_MODE=%s: the local Ray runtime accepts anyone who can reach it",
+                    os.environ["RAY_AUTH_MODE"],
+                )
             kw.update(num_cpus=max(os.cpu_count() or 1, self.cfg.actors), include_dashboard=False)
             ray.init(**kw)
         else:
@@ -197,12 +340,28 @@ class DistributedRuntime:
         import ray
 
         self.session = transport.open_session(self._learner_zenoh())
+        # the learner's own actors get a priority lane: a flood of garbage on other keys cannot
+        # push their chunks out of the inbox (a spoofed actor key can: that is what
+        # authentication and the ACL are for)
+        own = re.compile(re.escape(transport.traj_selector(self.run_id)[:-2]) + _SLOT_RE.pattern)
+
+        def is_own(key: str) -> bool:
+            m = own.fullmatch(key)
+            return m is not None and int(m.group(1)) < self.cfg.actors
+
         self.inbox = transport.BoundedInbox(
             capacity=self.opts.inbox_capacity,
             max_bytes=max(256 << 20, 2 * self.opts.max_message_bytes),
+            priority=is_own,
+            priority_capacity=self.opts.inbox_capacity,
         )
         self.traj_sub = transport.subscribe(
             self.session, transport.traj_selector(self.run_id), self.inbox
+        )
+        # heartbeats: tiny, bounded (drop-oldest), drained on the learner's thread
+        self.hb_inbox = transport.BoundedInbox(capacity=1024, max_bytes=4 << 20)
+        self.hb_sub = transport.subscribe(
+            self.session, transport.heartbeat_selector(self.run_id), self.hb_inbox
         )
         self.weights = transport.WeightsBroadcaster(
             self.session, self.run_id, self.opts.max_message_bytes
@@ -232,8 +391,7 @@ class DistributedRuntime:
             cpus,
             ", ".join(self._learner_zenoh().listen or self.opts.zenoh_connect),
         )
-        if self.metrics is not None:
-            self.metrics.set_actors_alive(len(self.slots))
+        self._publish_health(time.monotonic())
 
     def _actor_settings(
         self, index: int, env_ids: tuple[int, ...], zcfg: dict[str, Any]
@@ -263,22 +421,29 @@ class DistributedRuntime:
                 self.metrics.chunk_rejected(e.reason)
             self.rlog.warn(e.reason, "rejected a trajectory message on %s: %s", msg.key, e)
             return None
+        slot = self._slot_of(chunk)
+        if slot is not None and chunk.actor_id in slot.lost:
+            # a zombie: the incarnation was declared hung/dead (and killed); never mix its data
+            # with its successor's (they step the same env ids)
+            self._stale()
+            return None
         self.stats["accepted"] += 1
         now = time.time()
         self.last_chunk_time = now
-        slot = self._slot_of(chunk)
         if slot is not None:
             slot.last_chunk = now
+            self._alive(slot, chunk.actor_id, msg.received_at)
         if self.metrics is not None:
             self.metrics.chunk_accepted()
         return chunk
 
     def _slot_of(self, chunk: Chunk) -> _Slot | None:
-        name = chunk.actor_id.split(".", 1)[0]
-        if name.startswith("actor-"):
-            idx = name[len("actor-") :]
-            if idx.isdigit() and int(idx) < len(self.slots):
-                return self.slots[int(idx)]
+        return self._slot_by_id(chunk.actor_id)
+
+    def _slot_by_id(self, actor_id: str) -> _Slot | None:
+        m = _SLOT_RE.fullmatch(actor_id)
+        if m is not None and int(m.group(1)) < len(self.slots):
+            return self.slots[int(m.group(1))]
         return None
 
     def _check_owner(self, chunk: Chunk) -> None:
@@ -307,17 +472,19 @@ class DistributedRuntime:
     def collect(self, version: int) -> list[Chunk]:
         if self.cfg.mode == "sync":
             return self._collect_sync(version)
+        self.left_out = 0
         return self._collect_async(version)
 
     def _wait(self, timeout: float) -> transport.Message | None:
         msg = self.inbox.get(timeout)
-        self._account_drops()
-        self._check_actors()
+        self._poll()
         if msg is None and time.time() - self.last_chunk_time > self.opts.actor_timeout:
             log.warning(
-                "no trajectory chunk for %.0f s (actors alive: %d); still waiting",
+                "no trajectory chunk for %.0f s (actors up: %d of %d; transport %s); still waiting",
                 time.time() - self.last_chunk_time,
-                self._alive(),
+                self._alive_count(),
+                len(self.slots),
+                "degraded" if self.degraded else "ok",
             )
             if self.metrics is not None:
                 self.metrics.actor_timeout()
@@ -327,12 +494,34 @@ class DistributedRuntime:
     def _collect_sync(self, version: int) -> list[Chunk]:
         by_slot: dict[int, Chunk] = {}
         extra: list[Chunk] = []
-        needed = {s.index for s in self.slots if not s.dead}
-        while not needed <= set(by_slot):
-            msg = self._wait(0.5)
-            needed = {s.index for s in self.slots if not s.dead}
-            if not needed:
+        first: float | None = None  # monotonic arrival of the first chunk of this version
+        announced = False
+        while True:
+            self._poll()
+            # live: up, or still starting for the first time (waited for without a deadline);
+            # down: went down since they were last up (waited for at most sync_wait)
+            live = {s.index for s in self.slots if not s.dead and s.down_since is None}
+            down = {s.index for s in self.slots if not s.dead and s.down_since is not None}
+            if not live and not down:
                 raise RuntimeError("every actor has died; giving up")
+            missing_live = live - set(by_slot)
+            missing_down = down - set(by_slot)
+            if not missing_live and first is not None:
+                if not missing_down:
+                    break
+                left = first + self.opts.sync_wait - time.monotonic()
+                if left <= 0:
+                    break
+                if not announced:
+                    announced = True
+                    log.info(
+                        "version %d: waiting up to %.1f s for %s (down), then training on "
+                        "the other actors' chunks",
+                        version,
+                        left,
+                        ", ".join(f"actor-{i}" for i in sorted(missing_down)),
+                    )
+            msg = self._wait(0.25)
             if msg is None:
                 continue
             chunk = self._decode(msg, version)
@@ -341,17 +530,23 @@ class DistributedRuntime:
             if chunk.policy_version < version:
                 self._stale()
                 continue
+            if first is None:
+                first = time.monotonic()
             slot = self._slot_of(chunk)
             if slot is None:
                 extra.append(chunk)
             elif slot.index in by_slot:
                 # a second chunk of this version from one slot: a restarted incarnation
-                # re-collected it; keep the first, count the other as stale
+                # re-collected it, or the actor re-sent after a suspected loss; keep the first
                 self._stale()
             else:
                 by_slot[slot.index] = chunk
-        # external chunks of this version that arrived meanwhile
-        while (msg := self.inbox.get(0.0)) is not None:
+        # external chunks of this version that arrived meanwhile (bounded: under a flood the
+        # inbox never empties)
+        for _ in range(len(self.inbox)):
+            msg = self.inbox.get(0.0)
+            if msg is None:
+                break
             chunk = self._decode(msg, version)
             if chunk is None:
                 continue
@@ -359,6 +554,20 @@ class DistributedRuntime:
                 extra.append(chunk)
             else:
                 self._stale()
+        self.left_out = sum(1 for s in self.slots if not s.dead and s.index not in by_slot)
+        if self.left_out:
+            log.warning(
+                "version %d: training without %s (down for longer than --sync-wait %.1f s)",
+                version,
+                ", ".join(
+                    f"actor-{s.index} ({s.state})"
+                    for s in self.slots
+                    if not s.dead and s.index not in by_slot
+                ),
+                self.opts.sync_wait,
+            )
+            if self.metrics is not None:
+                self.metrics.actors_left_out(self.left_out)
         return [by_slot[i] for i in sorted(by_slot)] + extra
 
     def _collect_async(self, version: int) -> list[Chunk]:
@@ -372,11 +581,15 @@ class DistributedRuntime:
             if sum(c.env_steps for c in self.pool) >= target:
                 break
             msg = self._wait(0.5)
+            if all(s.dead for s in self.slots):
+                raise RuntimeError("every actor has died; giving up")
+            budget = 256  # then re-check the batch: a flood must not keep us here forever
             while msg is not None:
                 chunk = self._decode(msg, version)
                 if chunk is not None:
                     self.pool.append(chunk)
-                msg = self.inbox.get(0.0)
+                budget -= 1
+                msg = self.inbox.get(0.0) if budget > 0 else None
         # freshest first (newest version, then most recent arrival)
         order = sorted(
             range(len(self.pool)), key=lambda i: (self.pool[i].policy_version, i), reverse=True
@@ -393,39 +606,242 @@ class DistributedRuntime:
         return batch
 
     # --- actor health ------------------------------------------------------------------------
-    def _alive(self) -> int:
-        return sum(not s.dead for s in self.slots)
+    def _alive_count(self) -> int:
+        return sum(s.state == UP for s in self.slots)
 
-    def _check_actors(self) -> None:
+    def _alive(self, slot: _Slot, actor_id: str, when: float) -> None:
+        """A heartbeat or a chunk of ``actor_id`` arrived (monotonic ``when``)."""
+        if actor_id in slot.lost:
+            return
+        if slot.incarnation != actor_id:
+            if slot.incarnation is not None and slot.incarnation not in slot.lost:
+                # a new incarnation we did not see die (e.g. a restart between two polls)
+                self.seq.forget(slot.incarnation)
+            slot.incarnation = actor_id
+            log.info("actor-%d: incarnation %s reports", slot.index, actor_id)
+        slot.last_alive = max(slot.last_alive, when)
+        if slot.state == STARTING:
+            if slot.down_since is not None:
+                log.info(
+                    "actor-%d is back after %.1f s (restart %d)",
+                    slot.index,
+                    time.monotonic() - slot.down_since,
+                    slot.restarts,
+                )
+            slot.state = UP
+            slot.down_since = None
+
+    def _drain_heartbeats(self) -> None:
+        for msg in self.hb_inbox.drain(4096):
+            actor_id = msg.key.rsplit("/", 1)[-1]
+            slot = self._slot_by_id(actor_id)
+            if slot is None:
+                continue  # an external actor's (or a stranger's): nothing to supervise
+            try:
+                wire.decode_control(msg.payload, run_id=self.run_id, actor_id=actor_id)
+            except wire.WireError as e:
+                self.stats["heartbeats_rejected"] += 1
+                self.rlog.warn("heartbeat", "rejected a heartbeat on %s: %s", msg.key, e)
+                continue
+            self.stats["heartbeats"] += 1
+            self._alive(slot, actor_id, msg.received_at)
+
+    def _poll(self, force: bool = False) -> None:
+        """Heartbeats, Ray, the link; at most every POLL_PERIOD_S (chunks may flow fast)."""
+        now = time.monotonic()
+        if not force and now - self._last_poll < POLL_PERIOD_S:
+            return
+        self._last_poll = now
+        self._account_drops()
+        self._drain_heartbeats()
+        self._check_link(now)
+        self._check_actors(now)
+        self._publish_health(now)
+
+    def _check_link(self, now: float) -> None:
+        link_ok = True
+        if self.client_mode and self.session is not None:
+            try:
+                link_ok = bool(self.session.info.routers_zid())
+            except Exception:  # a closed session
+                link_ok = False
+        if link_ok and not self._link_ok:
+            self.link_up_at = now
+        self._link_ok = link_ok
+        up = [s for s in self.slots if s.state == UP and s.last_alive > 0]
+        silent = len(up) >= 2 and all(now - s.last_alive > DEGRADED_AFTER_S for s in up)
+        degraded = not link_ok or silent
+        if degraded and not self.degraded:
+            self.degraded, self.degraded_since = True, now
+            log.warning(
+                "transport degraded: %s; Zenoh keeps reconnecting, chunks published meanwhile "
+                "are lost and actors re-send",
+                "no connection to the Zenoh router"
+                if not link_ok
+                else f"no heartbeat from any of the {len(up)} live actors for "
+                f"{DEGRADED_AFTER_S:.0f} s",
+            )
+        elif not degraded and self.degraded:
+            self.degraded = False
+            log.warning("transport recovered after %.1f s", now - self.degraded_since)
+        if self.metrics is not None:
+            self.metrics.set_transport_degraded(self.degraded)
+
+    def _hang_checks_paused(self, now: float) -> bool:
+        if not self._link_ok or now - self.link_up_at < self.opts.heartbeat_timeout:
+            return True  # our own link is (or just was) down: silence proves nothing
+        up = [s for s in self.slots if s.state == UP]
+        return len(up) >= 2 and all(now - s.last_alive > self.opts.heartbeat_timeout for s in up)
+
+    def _check_actors(self, now: float) -> None:
         import ray
 
-        refs = [s.run_ref for s in self.slots if not s.dead]
-        if not refs:
+        # finished run() calls: crashes (or a loop that stopped by itself)
+        pending = [s for s in self.slots if s.run_ref is not None and not s.dead]
+        if pending:
+            ready, _ = ray.wait([s.run_ref for s in pending], num_returns=len(pending), timeout=0)
+            ready_ids = {id(r) for r in ready}
+            for slot in pending:
+                if id(slot.run_ref) in ready_ids:
+                    self._on_run_finished(slot, now)
+        # restarts whose back-off ended: probe until the new process accepts calls (a call made
+        # while Ray is still restarting it fails at once), then run it
+        for slot in self.slots:
+            if slot.state == RESTARTING and slot.run_ref is None and now >= slot.restart_at:
+                self._probe(slot, now)
+        # hangs
+        if self._hang_checks_paused(now):
             return
-        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=0)
-        for ref in ready:
-            slot = next(s for s in self.slots if s.run_ref is ref)
-            try:
-                result = ray.get(ref)
+        for slot in self.slots:
+            if slot.state == STARTING and now - slot.started_at > self.opts.actor_timeout:
                 log.warning(
-                    "actor-%d stopped by itself (%s); restarting its loop", slot.index, result
-                )
-            except ray.exceptions.RayActorError as e:
-                log.warning("actor-%d died (%s)", slot.index, type(e).__name__)
-            if slot.restarts >= self.opts.actor_max_restarts:
-                slot.dead = True
-                log.error(
-                    "actor-%d exceeded %d restarts; continuing without it",
+                    "actor-%d has not reported within --actor-timeout %.0f s of its start; "
+                    "restarting it",
                     slot.index,
-                    self.opts.actor_max_restarts,
+                    self.opts.actor_timeout,
                 )
+                self._lose(slot, now, HUNG)
+                try:
+                    ray.kill(slot.handle, no_restart=False)
+                except Exception as e:
+                    log.debug("ray.kill actor-%d: %s", slot.index, e)
                 continue
-            slot.restarts += 1
-            if self.metrics is not None:
-                self.metrics.actor_restarted()
-            slot.run_ref = slot.handle.run.remote()
+            if slot.state != UP or now - slot.last_alive <= self.opts.heartbeat_timeout:
+                continue
+            log.warning(
+                "actor-%d (%s) is hung: no heartbeat or chunk for %.1f s (--heartbeat-timeout "
+                "%.1f s); killing it so Ray restarts it",
+                slot.index,
+                slot.incarnation,
+                now - slot.last_alive,
+                self.opts.heartbeat_timeout,
+            )
+            self._lose(slot, now, HUNG)
+            try:
+                ray.kill(slot.handle, no_restart=False)
+            except Exception as e:  # already gone
+                log.debug("ray.kill actor-%d: %s", slot.index, e)
+
+    def _probe(self, slot: _Slot, now: float) -> None:
+        import ray
+
+        if slot.probe_ref is None:
+            slot.probe_ref = slot.handle.ping.remote()
+            return
+        ready, _ = ray.wait([slot.probe_ref], timeout=0)
+        if not ready:
+            return
+        ref, slot.probe_ref = slot.probe_ref, None
+        try:
+            ray.get(ref, timeout=0)
+        except ray.exceptions.ActorDiedError as e:
+            slot.state = DEAD
+            log.error("actor-%d is gone for good (%s); continuing without it", slot.index, e)
+            return
+        except ray.exceptions.RayError:
+            slot.restart_at = now + 0.5  # still restarting: ask again shortly
+            return
+        log.info("actor-%d: running it again (restart %d)", slot.index, slot.restarts)
+        slot.run_ref = slot.handle.run.remote()
+        slot.state = STARTING
+        slot.started_at = now
+
+    def _lose(self, slot: _Slot, now: float, state: str) -> None:
+        if slot.incarnation is not None:
+            slot.lost.add(slot.incarnation)
+            self.seq.forget(slot.incarnation)
+            slot.incarnation = None
+        slot.state = state
+        slot.last_alive = 0.0
+        if slot.down_since is None:
+            slot.down_since = now
+
+    def _on_run_finished(self, slot: _Slot, now: float) -> None:
+        import ray
+
+        ref, slot.run_ref = slot.run_ref, None
+        was_hung = slot.state == HUNG
+        process_alive = False
+        try:
+            result = ray.get(ref, timeout=0)
+            log.warning("actor-%d stopped by itself (%s)", slot.index, result)
+            process_alive = True
+        except ray.exceptions.ActorDiedError as e:
+            self._lose(slot, now, DEAD)
+            log.error(
+                "actor-%d died and Ray will not restart it (%s); continuing without it",
+                slot.index,
+                _first_line(e),
+            )
+            return
+        except ray.exceptions.RayActorError as e:
+            if not was_hung:
+                log.warning("actor-%d died (%s)", slot.index, _first_line(e))
+        except ray.exceptions.RayTaskError as e:
+            log.warning("actor-%d failed: %s", slot.index, _first_line(e))
+            process_alive = True
+        except Exception as e:  # GetTimeoutError cannot happen for a ready ref
+            log.warning("actor-%d: run() ended with %s", slot.index, _first_line(e))
+        self._lose(slot, now, RESTARTING)
+        if process_alive:
+            # a fresh process, not a reused half-broken one: every restart is a new incarnation
+            try:
+                ray.kill(slot.handle, no_restart=False)
+            except Exception as e:
+                log.debug("ray.kill actor-%d: %s", slot.index, e)
+        if slot.restarts >= self.opts.actor_max_restarts:
+            slot.state = DEAD
+            log.error(
+                "actor-%d exceeded %d restarts; continuing without it",
+                slot.index,
+                self.opts.actor_max_restarts,
+            )
+            return
+        slot.restarts += 1
+        self.restarts += 1
+        delay = min(
+            self.opts.restart_backoff * 2 ** (slot.restarts - 1), self.opts.restart_backoff_max
+        )
+        slot.restart_at = now + delay
+        log.warning(
+            "actor-%d: restart %d of %d in %.1f s (Ray restarts the process; its envs start "
+            "over from their seeds)",
+            slot.index,
+            slot.restarts,
+            self.opts.actor_max_restarts,
+            delay,
+        )
         if self.metrics is not None:
-            self.metrics.set_actors_alive(self._alive())
+            self.metrics.actor_restarted()
+
+    def _publish_health(self, now: float) -> None:
+        if self.metrics is None:
+            return
+        alive = [s for s in self.slots if s.state in (UP, STARTING) and s.down_since is None]
+        self.metrics.set_actors_alive(len(alive))
+        up = [s for s in self.slots if s.state == UP]
+        oldest = min((s.last_chunk for s in up), default=math.nan)
+        self.metrics.set_last_chunk_times(oldest, time.time())
 
     # --- teardown ----------------------------------------------------------------------------
     def close(self) -> None:
@@ -433,18 +849,20 @@ class DistributedRuntime:
 
         try:
             if self.slots and ray.is_initialized():
-                stops = [s.handle.stop.remote() for s in self.slots if not s.dead]
+                live = [s for s in self.slots if not s.dead]
+                stops = [s.handle.stop.remote() for s in live]
                 ray.wait(stops, num_returns=len(stops), timeout=5)
-                runs = [s.run_ref for s in self.slots if not s.dead]
+                runs = [s.run_ref for s in live if s.run_ref is not None]
                 ray.wait(runs, num_returns=len(runs), timeout=10)
-                closes = [s.handle.close.remote() for s in self.slots if not s.dead]
+                closes = [s.handle.close.remote() for s in live]
                 ray.wait(closes, num_returns=len(closes), timeout=5)
                 for s in self.slots:
                     ray.kill(s.handle, no_restart=True)
         finally:
-            sub = getattr(self, "traj_sub", None)
-            if sub is not None:
-                sub.undeclare()
+            for name in ("traj_sub", "hb_sub"):
+                sub = getattr(self, name, None)
+                if sub is not None:
+                    sub.undeclare()
             weights = getattr(self, "weights", None)
             if weights is not None:
                 weights.close()
@@ -452,6 +870,11 @@ class DistributedRuntime:
                 self.session.close()
             if self.started_ray and self.opts.ray_address is None:
                 ray.shutdown()
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[0][:300]}" if text else type(e).__name__
 
 
 def _reachable(endpoint: str) -> str:

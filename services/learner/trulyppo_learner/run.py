@@ -3,6 +3,13 @@
 Where the chunks come from is a ``Runtime``: in-process collectors, or Ray actors over Zenoh.
 Run-dir layout (``RUN_DIR``): ``config.yaml``, ``updates.jsonl`` (one JSON object per update),
 ``episodes.jsonl`` (``env_steps, return, length``), ``checkpoints/ckpt-XXXXXXXX.pt``.
+
+Resume (``train(resume=True)``, ``trulyppo train --resume RUN_DIR``): the newest checkpoint that
+verifies is loaded (a corrupt or truncated newer one is renamed ``*.corrupt`` with a warning, so
+it is never picked again nor counted by keep-last-K), and both logs are cut back to it: the
+update records after it and the episodes they finished are dropped, so the resumed run appends
+without a gap or a duplicate. The logs are fsync'ed before every checkpoint, so a checkpoint
+never runs ahead of the logs even after a machine crash.
 """
 
 from __future__ import annotations
@@ -10,6 +17,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -45,6 +53,10 @@ class InProcessRuntime:
     Each collector plays the part of one actor (same env indices and seeds), so an in-process run
     and a distributed sync run of one config produce the same chunks.
     """
+
+    #: sync batches left out actors / actors restarted: never, in-process
+    left_out = 0
+    restarts = 0
 
     def __init__(self, cfg: TrainConfig, run_id: str):
         spec = policy_spec(cfg)
@@ -101,6 +113,12 @@ class RunLog:
         self.episodes.flush()
         self.updates.write(json.dumps({k: _clean(v) for k, v in rec.items()}) + "\n")
         self.updates.flush()
+
+    def sync(self) -> None:
+        """fsync both logs (before a checkpoint: the checkpoint must not outlive them)."""
+        for f in (self.episodes, self.updates):
+            f.flush()
+            os.fsync(f.fileno())
 
     def close(self) -> None:
         self.updates.close()
@@ -171,12 +189,14 @@ def train(
     if resume:
         path, st = checkpoint.load_latest(run_dir)
         learner.load_state(st)
-        _truncate_logs(run_dir, learner.updates)
+        _quarantine_newer(run_dir, path)
+        _truncate_logs(run_dir, learner.updates, learner.env_steps)
         log.info(
-            "resumed from %s at update %d (%d env steps)",
+            "resumed from %s at update %d (%d env steps, policy version %d)",
             path.name,
             learner.updates,
             learner.env_steps,
+            learner.version,
         )
     else:
         cfg.to_yaml(run_dir / CONFIG_FILE)
@@ -207,9 +227,14 @@ def train(
             rec["wall_time"] = now - t_start
             rec["sps"] = steps / max(now - t_prev, 1e-9)
             rec["collect_seconds"] = collect_seconds
+            # sync: actors whose chunk this batch went without; restarts so far (this process)
+            rec["actors_left_out"] = int(getattr(runtime, "left_out", 0))
+            rec["actor_restarts"] = int(getattr(runtime, "restarts", 0))
             t_prev = now
             runlog.write(rec, episodes)
             if metrics is not None:
+                for reason, n in res.env_errors.items():
+                    metrics.env_errors(reason, n)
                 metrics.add_env_steps(steps)
                 metrics.observe_episodes([r for _, r, _ in episodes])
                 metrics.observe_update(
@@ -223,8 +248,10 @@ def train(
             if on_update is not None:
                 on_update(learner, {**rec, "_stats": res.stats, "_episodes": episodes})
             if cfg.checkpoint_every and learner.updates % cfg.checkpoint_every == 0:
+                runlog.sync()
                 checkpoint.save(run_dir, learner.updates, learner.state(), cfg.keep_checkpoints)
             bar.update(learner.env_steps, rec["sps"], rec["episode_return_mean"])
+        runlog.sync()
         checkpoint.save(run_dir, learner.updates, learner.state(), cfg.keep_checkpoints)
     finally:
         bar.close()
@@ -233,11 +260,24 @@ def train(
     return learner
 
 
-def _truncate_logs(run_dir: Path, updates: int) -> None:
-    """Drop log lines written after the checkpoint we resume from (no duplicate on resume)."""
+def _quarantine_newer(run_dir: Path, used: Path) -> None:
+    """Rename checkpoints newer than the one resumed from (they failed to load) to ``.corrupt``."""
+    for p in checkpoint.list_checkpoints(run_dir):
+        if p.name > used.name:
+            bad = p.with_name(p.name + ".corrupt")
+            p.replace(bad)
+            log.warning("moved the unusable checkpoint %s aside as %s", p.name, bad.name)
+
+
+def _truncate_logs(run_dir: Path, updates: int, env_steps: int) -> None:
+    """Drop log lines written after the checkpoint we resume from (no duplicate on resume).
+
+    ``updates`` / ``env_steps``: the checkpoint's counters. Update records up to ``updates`` and
+    episodes that ended at or before ``env_steps`` are kept (a torn last line is dropped).
+    """
     upath = run_dir / UPDATES_FILE
     kept: list[str] = []
-    last_steps = 0
+    last_update = 0
     if upath.exists():
         for line in upath.read_text().splitlines():
             try:
@@ -247,8 +287,17 @@ def _truncate_logs(run_dir: Path, updates: int) -> None:
             if rec.get("update", 0) > updates:
                 break
             kept.append(line)
-            last_steps = int(rec.get("env_steps", 0))
-        upath.write_text("".join(k + "\n" for k in kept))
+            last_update = int(rec.get("update", 0))
+        _rewrite(upath, kept)
+    if last_update != updates:
+        log.warning(
+            "%s ends at update %d but the checkpoint is at update %d: %d records are missing "
+            "(lost in a machine crash?)",
+            UPDATES_FILE,
+            last_update,
+            updates,
+            updates - last_update,
+        )
     epath = run_dir / EPISODES_FILE
     if epath.exists():
         ek: list[str] = []
@@ -257,7 +306,12 @@ def _truncate_logs(run_dir: Path, updates: int) -> None:
                 rec = json.loads(line)
             except json.JSONDecodeError:
                 break
-            if int(rec.get("env_steps", 0)) > last_steps:
+            if int(rec.get("env_steps", 0)) > env_steps:
                 break
             ek.append(line)
-        epath.write_text("".join(k + "\n" for k in ek))
+        _rewrite(epath, ek)
+
+
+def _rewrite(path: Path, lines: list[str]) -> None:
+    """Replace ``path`` with ``lines`` atomically (a crash mid-resume keeps the old file)."""
+    checkpoint.write_atomic(path, "".join(k + "\n" for k in lines).encode())

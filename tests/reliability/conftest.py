@@ -1,0 +1,7 @@
+"""Reliability fixtures: the session's Ray runtime (shared with the integration tests)."""
+
+from __future__ import annotations
+
+from tests.integration.conftest import ray_runtime
+
+__all__ = ["ray_runtime"]
