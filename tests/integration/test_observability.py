@@ -50,7 +50,9 @@ from tests.unit.test_dashboard import (
 )
 from tests.unit.test_plot import panel_cells
 
+import trulyppo
 from trulyppo import metrics as M
+from trulyppo import wire
 from trulyppo.plot import PANEL_TITLES
 
 pytestmark = pytest.mark.integration
@@ -309,6 +311,112 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveRun]:
         stop_process_group(proc, grace=30)
 
 
+# ------------------------------------------------------------------ without the live learner
+# These two come first (pytest keeps the file's order): the module's live run only starts with
+# the first test that needs it, so they do not compete with it for the machine's two cores.
+def test_metrics_port_0_disables_the_endpoint(tmp_path: Path) -> None:
+    """--metrics-port 0: the learner trains but listens on no TCP port at all."""
+    run_dir = tmp_path / "run"
+    log_path = tmp_path / "train.log"
+    cmd = train_cmd(
+        "--env", ENV_ID,
+        "--runtime", "inprocess",
+        "--run-dir", str(run_dir),
+        "--steps-per-env", "256",
+        "--minibatches", "8",
+        "--total-steps", str(512 * 2000),
+        "--checkpoint-every", "0",
+        "--metrics-port", "0",
+        "--no-progress",
+    )  # fmt: skip
+    with log_path.open("wb") as log:
+        proc = subprocess.Popen(
+            cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            cwd=tmp_path, start_new_session=True,
+        )  # fmt: skip
+    try:
+        updates = run_dir / "updates.jsonl"
+
+        def trained() -> bool:
+            assert proc.poll() is None, log_path.read_text()[-3000:]
+            return updates.is_file() and updates.read_text().count("\n") >= 2
+
+        wait_for("two updates of the in-process run", trained, START_TIMEOUT)
+        assert listening_ports_of(proc.pid) == set()
+        assert "metrics on" not in log_path.read_text()
+    finally:
+        stop_process_group(proc, grace=15)
+
+
+def test_trulyppo_plot_of_two_real_runs(tmp_path: Path) -> None:
+    """Two short real Hopper-v5 runs (ppo, truly-ppo; in-process), plotted through the CLI."""
+    procs = []
+    runs = []
+    for surrogate in ("ppo", "truly-ppo"):
+        run_dir = tmp_path / surrogate
+        runs.append(run_dir)
+        cmd = train_cmd(
+            "--env", ENV_ID,
+            "--surrogate", surrogate,
+            "--runtime", "inprocess",
+            "--run-dir", str(run_dir),
+            "--steps-per-env", "512",
+            "--minibatches", "8",
+            "--total-steps", str(1024 * 5),
+            "--checkpoint-every", "0",
+            "--metrics-port", "0",
+            "--no-progress",
+        )  # fmt: skip
+        procs.append(
+            subprocess.Popen(
+                cmd,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                cwd=tmp_path,
+                start_new_session=True,
+            )
+        )
+    try:
+        for p in procs:
+            out, _ = p.communicate(timeout=180)
+            assert p.returncode == 0, out.decode(errors="replace")[-3000:]
+    finally:
+        for p in procs:
+            stop_process_group(p, grace=5)
+    for run_dir in runs:
+        assert (run_dir / "updates.jsonl").read_text().count("\n") == 5
+        assert (run_dir / "episodes.jsonl").read_text().count("\n") > 10
+
+    out_png = tmp_path / "figs" / "hopper.png"
+    res = subprocess.run(
+        [sys.executable, "-m", "trulyppo.cli", "plot", *map(str, runs), "--out", str(out_png)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert res.stdout.strip() == (
+        f"wrote {out_png} (1800x1000, {len(PANEL_TITLES)} panels, surrogates: ppo, truly-ppo)"
+    )
+    assert out_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    img = mpimg.imread(out_png)
+    assert img.shape[:2] == (1000, 1800)
+    rgb = img[..., :3]
+    cells = panel_cells(rgb)
+    assert len(cells) == len(PANEL_TITLES) == 6
+    for title, cell in zip(PANEL_TITLES, cells, strict=True):
+        non_white = np.any(cell < 0.95, axis=-1).mean()
+        assert non_white > 0.03, (title, non_white)
+        # each surrogate's colour (tab10 blue: ppo, orange: truly-ppo) is drawn in every panel
+        for colour in ((0.122, 0.467, 0.706), (1.0, 0.498, 0.055)):
+            n = np.all(np.abs(cell - np.array(colour)) < 0.06, axis=-1).sum()
+            assert n > 50, (title, colour, n)
+        # an axes frame: a long dark horizontal line (the x axis) in every cell
+        dark_rows = (np.all(cell < 0.3, axis=-1).mean(axis=1) > 0.5).sum()
+        assert dark_rows >= 1, title
+
+
 # --------------------------------------------------------------------------------- 1: scrape
 def listening_sockets(port: int) -> list[tuple[str, str, int]]:
     """(table, local address hex, inode) of every LISTEN socket on ``port`` (/proc/net/tcp*)."""
@@ -389,6 +497,12 @@ def test_live_scrape_has_the_whole_contract_with_sane_values(live: LiveRun) -> N
         }
         assert set(M.REJECTION_REASONS) <= reasons
         assert len(reasons) <= M.MAX_REASONS + 1
+        env_reasons = {
+            dict(items)["reason"]
+            for name, items in s.samples
+            if name == "trulyppo_env_errors_total"
+        }
+        assert env_reasons == {*wire.ENV_ERROR_REASONS, M.OTHER_REASON}  # what actors report
     trulyppo_series = {k for k in first.samples if k[0].startswith("trulyppo_")}
     assert trulyppo_series == {k for k in second.samples if k[0].startswith("trulyppo_")}, (
         "the set of series changed between scrapes (an unbounded label?)"
@@ -453,7 +567,7 @@ def check_values(s: Scrape, live: LiveRun) -> None:
     assert g("trulyppo_actors_alive") == ACTORS
     assert g("trulyppo_env_steps_per_second") > 0
     assert g("trulyppo_transport_degraded") == 0
-    assert g("trulyppo_info", version=__import__("trulyppo").__version__) == 1
+    assert g("trulyppo_info", version=trulyppo.__version__) == 1
 
     # counters agree with each other: one batch of BATCH steps and ACTORS chunks per update
     steps = g("trulyppo_env_steps_total")
@@ -506,42 +620,9 @@ def test_metrics_bind_loopback_by_default(live: LiveRun) -> None:
         socket.create_connection(("127.0.0.2", live.metrics_port), timeout=5).close()
 
 
-def test_metrics_port_0_disables_the_endpoint(tmp_path: Path) -> None:
-    """--metrics-port 0: the learner trains but listens on no TCP port at all."""
-    run_dir = tmp_path / "run"
-    log_path = tmp_path / "train.log"
-    cmd = train_cmd(
-        "--env", ENV_ID,
-        "--runtime", "inprocess",
-        "--run-dir", str(run_dir),
-        "--steps-per-env", "256",
-        "--minibatches", "8",
-        "--total-steps", str(512 * 2000),
-        "--checkpoint-every", "0",
-        "--metrics-port", "0",
-        "--no-progress",
-    )  # fmt: skip
-    with log_path.open("wb") as log:
-        proc = subprocess.Popen(
-            cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            cwd=tmp_path, start_new_session=True,
-        )  # fmt: skip
-    try:
-        updates = run_dir / "updates.jsonl"
-
-        def trained() -> bool:
-            assert proc.poll() is None, log_path.read_text()[-3000:]
-            return updates.is_file() and updates.read_text().count("\n") >= 2
-
-        wait_for("two updates of the in-process run", trained, START_TIMEOUT)
-        assert listening_ports_of(proc.pid) == set()
-        assert "metrics on" not in log_path.read_text()
-    finally:
-        stop_process_group(proc, grace=15)
-
-
 def test_the_listening_socket_check_sees_a_real_listener(live: LiveRun) -> None:
-    """Positive control for the test above: the live learner does own its metrics listener."""
+    """Positive control for test_metrics_port_0_disables_the_endpoint: the live learner does
+    own its metrics listener, so "no listener" there is not a blind check."""
     assert live.metrics_port in listening_ports_of(live.proc.pid)
 
 
@@ -552,6 +633,8 @@ def prometheus(
 ) -> Iterator[tuple[int, subprocess.Popen[bytes]]]:
     """A real Prometheus on a free loopback port scraping the live learner every second."""
     if PROMETHEUS is None:
+        if os.environ.get("CI"):  # scripts/setup-dev.sh installs it: missing in CI is a failure
+            pytest.fail("prometheus not installed in CI (scripts/setup-dev.sh installs it)")
         pytest.skip("prometheus not installed (Debian package `prometheus`)")
     tmp = tmp_path_factory.mktemp("prometheus")
     config = rewritten_config(tmp, f"127.0.0.1:{live.metrics_port}", interval="1s")
@@ -667,73 +750,3 @@ def test_every_dashboard_query_returns_live_data(
             assert res["status"] == "success", (expr, res)
             if NAME_RE.search(expr):
                 assert res["data"]["result"], f"{path.name}: no live data for {expr!r}"
-
-
-# ----------------------------------------------------------------------------------- 4: plot
-def test_trulyppo_plot_of_two_real_runs(tmp_path: Path) -> None:
-    """Two short real Hopper-v5 runs (ppo, truly-ppo; in-process), plotted through the CLI."""
-    procs = []
-    runs = []
-    for surrogate in ("ppo", "truly-ppo"):
-        run_dir = tmp_path / surrogate
-        runs.append(run_dir)
-        cmd = train_cmd(
-            "--env", ENV_ID,
-            "--surrogate", surrogate,
-            "--runtime", "inprocess",
-            "--run-dir", str(run_dir),
-            "--steps-per-env", "512",
-            "--minibatches", "8",
-            "--total-steps", str(1024 * 5),
-            "--checkpoint-every", "0",
-            "--metrics-port", "0",
-            "--no-progress",
-        )  # fmt: skip
-        procs.append(
-            subprocess.Popen(
-                cmd,
-                stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT,
-                cwd=tmp_path,
-                start_new_session=True,
-            )
-        )
-    try:
-        for p in procs:
-            out, _ = p.communicate(timeout=180)
-            assert p.returncode == 0, out.decode(errors="replace")[-3000:]
-    finally:
-        for p in procs:
-            stop_process_group(p, grace=5)
-    for run_dir in runs:
-        assert (run_dir / "updates.jsonl").read_text().count("\n") == 5
-        assert (run_dir / "episodes.jsonl").read_text().count("\n") > 10
-
-    out_png = tmp_path / "figs" / "hopper.png"
-    res = subprocess.run(
-        [sys.executable, "-m", "trulyppo.cli", "plot", *map(str, runs), "--out", str(out_png)],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-    )
-    assert res.returncode == 0, res.stdout + res.stderr
-    assert res.stdout.strip() == (
-        f"wrote {out_png} (1800x1000, {len(PANEL_TITLES)} panels, surrogates: ppo, truly-ppo)"
-    )
-    assert out_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    img = mpimg.imread(out_png)
-    assert img.shape[:2] == (1000, 1800)
-    rgb = img[..., :3]
-    cells = panel_cells(rgb)
-    assert len(cells) == len(PANEL_TITLES) == 6
-    for title, cell in zip(PANEL_TITLES, cells, strict=True):
-        non_white = np.any(cell < 0.95, axis=-1).mean()
-        assert non_white > 0.03, (title, non_white)
-        # each surrogate's colour (tab10 blue: ppo, orange: truly-ppo) is drawn in every panel
-        for colour in ((0.122, 0.467, 0.706), (1.0, 0.498, 0.055)):
-            n = np.all(np.abs(cell - np.array(colour)) < 0.06, axis=-1).sum()
-            assert n > 50, (title, colour, n)
-        # an axes frame: a long dark horizontal line (the x axis) in every cell
-        dark_rows = (np.all(cell < 0.3, axis=-1).mean(axis=1) > 0.5).sum()
-        assert dark_rows >= 1, title
