@@ -378,7 +378,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         if cfg.runtime == "inprocess":
             if cfg.mode != "sync":
                 _fail("--mode async needs --runtime ray (in-process collection is sequential)")
-            runtime: Any = InProcessRuntime(cfg, run_id)
+            runtime: Any = InProcessRuntime(cfg, run_id, metrics)
         else:
             from trulyppo_actor.actor import RolloutActor
             from trulyppo_learner.distributed import DistributedRuntime, runtime_options_from_args

@@ -369,3 +369,38 @@ def test_box_env_picks_mujoco_preset(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert (cfg.actors, cfg.envs_per_actor, cfg.lr, cfg.ent_coef) == (2, 1, 3e-4, 0.0)
     assert not cfg.anneal_clip
     assert cfg.surrogate_params == {"delta": 0.03, "alpha": 5.0}
+
+
+def test_inprocess_run_reports_collectors_as_live_actors(tmp_path: Path) -> None:
+    """An in-process run feeds the same liveness series as a distributed one (no false alerts)."""
+    from trulyppo.config import build_config
+    from trulyppo.metrics import LearnerMetrics
+    from trulyppo_learner.run import InProcessRuntime, train
+
+    cfg = build_config(
+        {
+            "env_id": "Pendulum-v1",
+            "runtime": "inprocess",
+            "steps_per_env": 64,
+            "minibatches": 4,
+            "epochs": 1,
+            "total_steps": 2 * 2 * 64,
+            "checkpoint_every": 0,
+        },
+        discrete=False,
+    )
+    metrics = LearnerMetrics("inproc-metrics", cfg.surrogate, cfg.env_id)
+    train(
+        cfg,
+        tmp_path / "run",
+        "inproc-metrics",
+        InProcessRuntime(cfg, "inproc-metrics", metrics),
+        progress=False,
+        metrics=metrics,
+    )
+    labels = {"run_id": "inproc-metrics", "surrogate": cfg.surrogate, "env_id": cfg.env_id}
+    sample = metrics.registry.get_sample_value
+    assert sample("trulyppo_actors_alive", labels) == cfg.actors
+    assert sample("trulyppo_trajectory_chunks_total", labels) == 2 * cfg.actors
+    assert sample("trulyppo_weights_published_total", labels) == 3  # initial + after 2 updates
+    assert sample("trulyppo_updates_total", labels) == 2

@@ -58,8 +58,9 @@ class InProcessRuntime:
     left_out = 0
     restarts = 0
 
-    def __init__(self, cfg: TrainConfig, run_id: str):
+    def __init__(self, cfg: TrainConfig, run_id: str, metrics: LearnerMetrics | None = None):
         spec = policy_spec(cfg)
+        self.metrics = metrics
         V = cfg.envs_per_actor
         self.collectors = [
             Collector(
@@ -77,13 +78,24 @@ class InProcessRuntime:
 
     def start(self, weights: WeightsMessage) -> None:
         self.publish(weights)
+        if self.metrics is not None:
+            # the same liveness series as a distributed run, so its alerts hold here too
+            self.metrics.set_actors_alive(len(self.collectors))
 
     def publish(self, weights: WeightsMessage) -> None:
         for c in self.collectors:
             c.set_weights(weights.policy_version, weights.state, weights.obs_norm)
+        if self.metrics is not None:
+            self.metrics.weights_published()
 
     def collect(self, version: int) -> list[Chunk]:
-        return [c.collect() for c in self.collectors]
+        chunks = [c.collect() for c in self.collectors]
+        if self.metrics is not None:
+            now = time.time()
+            for _ in chunks:
+                self.metrics.chunk_accepted()
+            self.metrics.set_last_chunk_times(now, now)
+        return chunks
 
     def close(self) -> None:
         for c in self.collectors:
