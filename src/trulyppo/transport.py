@@ -618,7 +618,41 @@ HEARTBEAT_QOS = TopicQoS(
 )
 
 
-class TopicPublisher:
+class _Closing:
+    """``with`` support for the handles below: leaving the block closes them."""
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+class _Declared(_Closing):
+    """A declared Zenoh entity: ``close()`` undeclares it once (``undeclare`` is an alias)."""
+
+    _closed = False
+
+    def _undeclare(self) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(zenoh.ZError):
+            self._undeclare()
+
+    def undeclare(self) -> None:
+        self.close()
+
+
+class TopicPublisher(_Declared):
     """A declared Zenoh publisher with a size check and counters.
 
     ``put`` may block (BLOCK topics) while the link is saturated; ``put_seconds`` accumulates
@@ -683,22 +717,8 @@ class TopicPublisher:
         except zenoh.ZError:
             return False
 
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        with contextlib.suppress(zenoh.ZError):
-            self._pub.undeclare()
-
-    undeclare = close
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
+    def _undeclare(self) -> None:
+        self._pub.undeclare()
 
 
 def declare_publisher(
@@ -889,7 +909,7 @@ def subscribe(session: zenoh.Session, selector: str, inbox: BoundedInbox) -> zen
 # latest value (late joiners)
 
 
-class LatestValueQueryable:
+class LatestValueQueryable(_Declared):
     """Learner side: holds the latest payload and answers ``session.get(key)`` with it.
 
     No value yet means no reply (the query finishes empty, :func:`fetch_latest` returns None).
@@ -929,22 +949,8 @@ class LatestValueQueryable:
                 except zenoh.ZError:
                     pass
 
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        with contextlib.suppress(zenoh.ZError):
-            self._queryable.undeclare()
-
-    undeclare = close
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
+    def _undeclare(self) -> None:
+        self._queryable.undeclare()
 
 
 def fetch_latest(session: zenoh.Session, key: str, timeout: float) -> bytes | None:
@@ -967,7 +973,7 @@ def fetch_latest(session: zenoh.Session, key: str, timeout: float) -> bytes | No
     return None
 
 
-class WeightsBroadcaster:
+class WeightsBroadcaster(_Closing):
     """Learner side: publish weights and keep answering late joiners with the latest."""
 
     def __init__(
@@ -1002,13 +1008,6 @@ class WeightsBroadcaster:
         self.publisher.close()
         self.queryable.close()
 
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
 
 
 # --------------------------------------------------------------------------------------------
