@@ -15,6 +15,7 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
+import itertools  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import platform  # noqa: E402
@@ -96,14 +97,15 @@ def alternate(cases: Sequence[T], repeats: int) -> Iterator[tuple[int, T]]:
 # --------------------------------------------------------------------------------------------
 # output
 # --------------------------------------------------------------------------------------------
-def fmt(v: Any, spec: str = ".0f") -> str:
+def fmt(v: Any, spec: str = ".0f", suffix: str = "") -> str:
+    """A number for a table cell (``suffix`` appended), "n/a" for NaN, "-" for None."""
     if v is None:
         return "-"
     if isinstance(v, float):
         if not math.isfinite(v):
             return "n/a"
-        return format(v, spec)
-    return str(v)
+        return format(v, spec) + suffix
+    return str(v) + suffix
 
 
 def table(headers: Sequence[str], rows: Sequence[Sequence[Any]], markdown: bool = False) -> str:
@@ -114,10 +116,12 @@ def table(headers: Sequence[str], rows: Sequence[Sequence[Any]], markdown: bool 
         out = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
         out += ["| " + " | ".join(row) + " |" for row in cells]
         return "\n".join(out)
-    widths = [max(len(h), *(len(r[i]) for r in cells)) for i, h in enumerate(headers)]
+    widths = [max([len(h)] + [len(r[i]) for r in cells]) for i, h in enumerate(headers)]
 
     def line(row: Sequence[str]) -> str:
-        parts = [row[0].ljust(widths[0])] + [c.rjust(w) for c, w in zip(row[1:], widths[1:])]
+        parts = [row[0].ljust(widths[0])] + [
+            c.rjust(w) for c, w in zip(row[1:], widths[1:], strict=True)
+        ]
         return "  ".join(parts)
 
     head = line(list(headers))
@@ -231,36 +235,79 @@ def proc_status_kb(pid: int, keys: Sequence[str] = ("VmRSS", "VmHWM")) -> dict[s
 
 @dataclass
 class ProcSampler:
-    """Samples a process's VmRSS / VmHWM from /proc every ``period`` seconds in a thread.
+    """Samples a process's VmRSS / VmHWM from /proc every ``period`` seconds in a thread, and
+    every ``tree_period`` seconds the CPU time of its whole process tree and of the machine.
 
     ``peak_mb`` is the last VmHWM read (the kernel's high-water mark, so a peak between two
-    samples is not missed, only one in the last ``period`` before exit).
+    samples is not missed, only one in the last ``period`` before exit). ``other_cores`` is
+    the machine's busy time minus the tree's over the sampled span: what OTHER users kept
+    busy meanwhile, in cores (processes of the tree that exit lose < ``tree_period`` each).
     """
 
     pid: int
     period: float = 0.5
-    samples: list[tuple[float, float]] = field(default_factory=list)  # (monotonic, RSS MB)
+    tree_period: float = 1.0
+    samples: list[tuple[float, float]] = field(default_factory=list)  # (time.time(), RSS MB)
     peak_mb: float = math.nan
+    tree_cpu_s: float = 0.0
+    other_cores: float = math.nan
+    #: (time.time(), CPU seconds of the tree so far) at every tree scan
+    cpu_timeline: list[tuple[float, float]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self._stop = threading.Event()
+        self._first: dict[int, float] = {}
+        self._last: dict[int, float] = {}
         self._t = threading.Thread(target=self._run, daemon=True)
         self._t.start()
 
+    def _scan_tree(self) -> None:
+        for p in descendants(self.pid):
+            c = cpu_seconds(p)
+            if math.isfinite(c):
+                self._first.setdefault(p, c)
+                self._last[p] = c
+
     def _run(self) -> None:
+        m0 = machine_cpu_seconds()[0]
+        t0 = time.monotonic()
+        next_tree = t0
         while True:
             st = proc_status_kb(self.pid)
             if st:
                 if "VmRSS" in st:
-                    self.samples.append((time.monotonic(), st["VmRSS"] / 1024.0))
+                    self.samples.append((time.time(), st["VmRSS"] / 1024.0))
                 if "VmHWM" in st:
                     self.peak_mb = st["VmHWM"] / 1024.0
+            now = time.monotonic()
+            if now >= next_tree:
+                self._scan_tree()
+                next_tree = now + self.tree_period
+                self.tree_cpu_s = sum(self._last[p] - self._first[p] for p in self._last)
+                self.cpu_timeline.append((time.time(), self.tree_cpu_s))
+                busy = machine_cpu_seconds()[0] - m0
+                if now > t0:
+                    self.other_cores = max(0.0, busy - self.tree_cpu_s) / (now - t0)
             if self._stop.wait(self.period):
                 return
 
     def stop(self) -> None:
         self._stop.set()
         self._t.join(timeout=5)
+
+    def cpu_between(self, t0: float, t1: float) -> float:
+        """CPU seconds the tree used between two ``time.time()`` instants (interpolated)."""
+        tl = self.cpu_timeline
+        if len(tl) < 2 or t0 < tl[0][0] or t1 > tl[-1][0] or t1 <= t0:
+            return math.nan
+
+        def at(t: float) -> float:
+            for (ta, ca), (tb, cb) in itertools.pairwise(tl):
+                if ta <= t <= tb:
+                    return ca + (cb - ca) * ((t - ta) / (tb - ta) if tb > ta else 0.0)
+            return math.nan
+
+        return at(t1) - at(t0)
 
 
 def run_logged(
@@ -284,7 +331,7 @@ def run_logged(
             cwd=str(cwd) if cwd else None,
             start_new_session=True,
         )
-        sampler = ProcSampler(proc.pid, sample_rss) if sample_rss else None
+        sampler = ProcSampler(proc.pid, sample_rss, tree_period=0.5) if sample_rss else None
         try:
             rc = proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
@@ -418,9 +465,14 @@ def run_trulyppo(
     mode: str,
     warmup: int,
     timeout: float,
+    src: str | None = None,
     **kw: Any,
 ) -> dict[str, Any]:
     """One ``trulyppo train`` subprocess; its steady-state figures and start-up.
+
+    ``src``: run the ``trulyppo`` package found in this directory instead (put first on
+    PYTHONPATH, so the learner and its Ray actors import it), e.g. a checkout of an older
+    commit's ``src`` for a before/after comparison.
 
     Start-up: launch -> end of the ``warmup``-th update (Python imports, Ray start, actor
     processes, Zenoh connection, the first collections and updates). ``init_s``: launch ->
@@ -428,7 +480,10 @@ def run_trulyppo(
     """
     run_dir = work / name
     cmd = trulyppo_train_cmd(run_dir, name.replace("/", "_"), steps, mode, **kw)
-    rc, t_launch, wall, sampler = run_logged(cmd, work / f"{name}.log", timeout, bench_env())
+    env = bench_env()
+    if src:
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (src, env.get("PYTHONPATH")) if p)
+    rc, t_launch, wall, sampler = run_logged(cmd, work / f"{name}.log", timeout, env)
     recs = read_updates(run_dir)
     res: dict[str, Any] = {
         "ok": rc == 0 and bool(recs),
@@ -437,6 +492,8 @@ def run_trulyppo(
         "updates": len(recs),
         "peak_rss_mb": sampler.peak_mb if sampler else math.nan,
         "rss_samples": sampler.samples if sampler else [],
+        "other_cores_during": sampler.other_cores if sampler else math.nan,
+        "tree_cpu_s": sampler.tree_cpu_s if sampler else math.nan,
     }
     if not res["ok"]:
         res["log_tail"] = tail(work / f"{name}.log")
@@ -447,6 +504,10 @@ def run_trulyppo(
     cum = [int(r["env_steps"]) for r in recs]
     sps, dt, n = steady_state(times, cum, warmup)
     w = min(max(1, warmup), len(recs))
+    t_w, t_end = t_clock0 + times[w - 1], t_clock0 + times[-1]
+    cpu = sampler.cpu_between(t_w, t_end) if sampler else math.nan
+    res["steady_cpu_ms_per_2048"] = 1e3 * cpu / (cum[-1] - cum[w - 1]) * PAPER_BATCH
+    res["steady_cpu_cores"] = cpu / dt if dt else math.nan
     res.update(
         {
             "steady_sps": sps,
@@ -499,9 +560,7 @@ def time_env_step(env_id: str = "Hopper-v5", seconds: float = 2.0, seed: int = 0
     return dt / n
 
 
-def time_inference(
-    num_envs: int = 1, n: int = 4000, obs_dim: int = 11, act_dim: int = 3
-) -> float:
+def time_inference(num_envs: int = 1, n: int = 4000, obs_dim: int = 11, act_dim: int = 3) -> float:
     """Seconds per batched policy step (``NumpyPolicy.act_box`` over ``num_envs`` envs, float32,
     the actors' hot path), per call."""
     import numpy as np
@@ -578,7 +637,9 @@ class Ceiling:
 
 
 def measure_ceiling(update_repeats: int = 3, env_seconds: float = 2.0) -> Ceiling:
-    return Ceiling(time_env_step(seconds=env_seconds), time_inference(), time_update(update_repeats))
+    return Ceiling(
+        time_env_step(seconds=env_seconds), time_inference(), time_update(update_repeats)
+    )
 
 
 def ceiling_from_samples(samples: Sequence[Ceiling]) -> Ceiling:
@@ -597,3 +658,93 @@ def timed(fn: Callable[[], Any], n: int) -> list[float]:
         fn()
         out.append(time.perf_counter() - t0)
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# process trees and CPU accounting (/proc)
+# --------------------------------------------------------------------------------------------
+CLK_TCK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def descendants(root: int) -> list[int]:
+    """``root`` and every process below it (scan of /proc)."""
+    parent: dict[int, int] = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    parent[int(d)] = int(f.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                pass
+    out, i = [root], 0
+    while i < len(out):
+        out += [p for p, q in parent.items() if q == out[i]]
+        i += 1
+    return out
+
+
+def cmdline(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read().replace(b"\0", b" ").decode(errors="replace").strip()
+    except OSError:
+        return ""
+
+
+def cpu_seconds(pid: int) -> float:
+    """utime + stime of a process in seconds (NaN once gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / CLK_TCK
+    except (OSError, ValueError, IndexError):
+        return math.nan
+
+
+def machine_cpu_seconds() -> tuple[float, float]:
+    """(busy, total) CPU seconds of the whole machine since boot, from /proc/stat."""
+    with open("/proc/stat") as f:
+        vals = [int(x) for x in f.readline().split()[1:]]
+    idle = vals[3] + (vals[4] if len(vals) > 4 else 0)
+    total = sum(vals[:8])
+    return (total - idle) / CLK_TCK, total / CLK_TCK
+
+
+def role_of(cmd: str, learner_pid: int, pid: int) -> str:
+    """A short role name of a process of a trulyppo run."""
+    if pid == learner_pid:
+        return "learner"
+    if "RolloutActor" in cmd:
+        return "actor"
+    for key, name in (
+        ("gcs_server", "ray gcs_server"),
+        ("raylet", "ray raylet"),
+        ("dashboard.py", "ray dashboard"),
+        ("DashboardAgent", "ray agents"),
+        ("RuntimeEnvAgent", "ray agents"),
+        ("log_monitor", "ray log monitor"),
+        ("monitor.py", "ray monitor"),
+        ("ray::IDLE", "ray idle workers"),
+    ):
+        if key in cmd:
+            return name
+    return "other (ray)"
+
+
+def busy_cores(seconds: float = 1.0) -> float:
+    """Cores the whole machine kept busy over the next ``seconds`` (from /proc/stat)."""
+    b0, t0 = machine_cpu_seconds()
+    time.sleep(seconds)
+    b1, t1 = machine_cpu_seconds()
+    return (b1 - b0) / max(t1 - t0, 1e-9) * CORES
+
+
+def wait_quiet(threshold: float, max_wait: float, sample: float = 1.0) -> float:
+    """On a shared machine: wait (at most ``max_wait`` s) until the other load keeps fewer
+    than ``threshold`` cores busy, measured over ``sample`` s. Returns the last measured
+    background load in cores (the benchmark is idle meanwhile, so that is all other users)."""
+    deadline = time.monotonic() + max_wait
+    while True:
+        busy = busy_cores(sample)
+        if busy <= threshold or time.monotonic() >= deadline:
+            return busy

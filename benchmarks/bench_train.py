@@ -214,18 +214,29 @@ def rllib_worker(steps: int, seed: int, out: str) -> None:
     Path(out).write_text(json.dumps(res))
 
 
-def run_baseline(kind: str, work: Path, name: str, steps: int, seed: int, warmup: int,
-                 timeout: float) -> dict[str, Any]:
+def run_baseline(
+    kind: str, work: Path, name: str, steps: int, seed: int, warmup: int, timeout: float
+) -> dict[str, Any]:
     """One SB3/RLlib worker subprocess; steady-state figures from its iteration marks."""
     out = work / f"{name}.json"
-    cmd = [sys.executable, __file__, f"--_{kind}-worker", str(out), "--steps", str(steps),
-           "--seed", str(seed)]
+    cmd = [
+        sys.executable,
+        __file__,
+        f"--_{kind}-worker",
+        str(out),
+        "--steps",
+        str(steps),
+        "--seed",
+        str(seed),
+    ]
     rc, t_launch, wall, sampler = C.run_logged(cmd, work / f"{name}.log", timeout, C.bench_env())
     res: dict[str, Any] = {
         "ok": rc == 0 and out.exists(),
         "returncode": rc,
         "process_wall_s": wall,
         "peak_rss_mb": sampler.peak_mb if sampler else math.nan,
+        "other_cores_during": sampler.other_cores if sampler else math.nan,
+        "tree_cpu_s": sampler.tree_cpu_s if sampler else math.nan,
     }
     if not res["ok"]:
         res["log_tail"] = C.tail(work / f"{name}.log")
@@ -238,6 +249,9 @@ def run_baseline(kind: str, work: Path, name: str, steps: int, seed: int, warmup
         cum = [(i + 1) * d["steps_per_iteration"] for i in range(len(ends))]
     sps, dt, n = C.steady_state(ends, cum, warmup)
     w = min(max(1, warmup), len(ends))
+    cpu = sampler.cpu_between(ends[w - 1], ends[-1]) if sampler else math.nan
+    res["steady_cpu_ms_per_2048"] = 1e3 * cpu / (cum[-1] - cum[w - 1]) * C.PAPER_BATCH
+    res["steady_cpu_cores"] = cpu / dt if dt else math.nan
     res.update(
         {
             "steady_sps": sps,
@@ -260,6 +274,8 @@ def run_baseline(kind: str, work: Path, name: str, steps: int, seed: int, warmup
 # the benchmark
 # --------------------------------------------------------------------------------------------
 def label(case: str) -> str:
+    if case.endswith("@base"):
+        return label(case[: -len("@base")]) + " (--base-src)"
     return {
         "sync": "trulyppo sync",
         "async": "trulyppo async",
@@ -270,10 +286,18 @@ def label(case: str) -> str:
 
 
 def run_case(case: str, r: int, args: argparse.Namespace, work: Path) -> dict[str, Any]:
-    name = f"{case}-r{r}"
-    if case in ("sync", "async"):
+    name = f"{case.replace('@', '-')}-r{r}"
+    mode, _, base = case.partition("@")
+    if mode in ("sync", "async"):
         return C.run_trulyppo(
-            work, name, args.steps, case, args.warmup, args.timeout, seed=r,
+            work,
+            name,
+            args.steps,
+            mode,
+            args.warmup,
+            args.timeout,
+            src=args.base_src if base else None,
+            seed=r,
             surrogate=args.surrogate,
         )
     if case == "ceiling":
@@ -284,6 +308,8 @@ def run_case(case: str, r: int, args: argparse.Namespace, work: Path) -> dict[st
 
 def benchmark(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     cases = [m for m in args.modes]
+    if args.base_src:
+        cases += [f"{m}@base" for m in args.modes]
     notes: list[str] = []
     if "sb3" in args.baselines:
         cases.append("sb3")
@@ -296,21 +322,30 @@ def benchmark(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     cases.append("ceiling")
     runs: dict[str, list[dict[str, Any]]] = {c: [] for c in cases}
     for r, case in C.alternate(cases, args.repeats):
+        other = C.wait_quiet(args.quiet_threshold, args.quiet_wait)
         load = C.load_average()
-        C.log(f"repeat {r + 1}/{args.repeats}: {label(case)} ({C.load_str()})")
+        C.log(
+            f"repeat {r + 1}/{args.repeats}: {label(case)} ({C.load_str()}; other load "
+            f"{other:.2f} cores)"
+        )
         res = run_case(case, r, args, work)
         res["load_before"] = list(load)
+        res["other_load_cores_before"] = other
         res["load_after"] = list(C.load_average())
         runs[case].append(res)
         if not res["ok"]:
             C.log(f"  FAILED (rc {res.get('returncode')}):\n{res.get('log_tail', '')}")
         elif case == "ceiling":
             c = res["ceiling"]
-            C.log(f"  env.step {1e6 * c.env_step_s:.0f} us, inference {1e6 * c.inference_s:.1f} "
-                  f"us, update {c.update_s:.3f} s -> ceiling {c.sps:.0f} sps")
+            C.log(
+                f"  env.step {1e6 * c.env_step_s:.0f} us, inference {1e6 * c.inference_s:.1f} "
+                f"us, update {c.update_s:.3f} s -> ceiling {c.sps:.0f} sps"
+            )
         else:
-            C.log(f"  steady {res['steady_sps']:.0f} sps, start-up {res['startup_s']:.1f} s, "
-                  f"wall {res['process_wall_s']:.1f} s, peak RSS {res['peak_rss_mb']:.0f} MB")
+            C.log(
+                f"  steady {res['steady_sps']:.0f} sps, start-up {res['startup_s']:.1f} s, "
+                f"wall {res['process_wall_s']:.1f} s, peak RSS {res['peak_rss_mb']:.0f} MB"
+            )
     return {"cases": cases, "runs": runs, "notes": notes}
 
 
@@ -323,37 +358,78 @@ def summarise(res: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
             continue
         ok = [r for r in runs[case] if r["ok"]]
         row: dict[str, Any] = {"label": label(case), "runs_ok": len(ok), "runs": len(runs[case])}
-        for k in ("steady_sps", "startup_s", "init_s", "process_wall_s",
-                  "total_sps_incl_startup", "update_s", "collect_s", "peak_rss_mb"):
+        for k in (
+            "steady_sps",
+            "startup_s",
+            "init_s",
+            "process_wall_s",
+            "total_sps_incl_startup",
+            "update_s",
+            "collect_s",
+            "peak_rss_mb",
+            "steady_cpu_ms_per_2048",
+            "steady_cpu_cores",
+        ):
             row[k] = C.summary([r.get(k, math.nan) for r in ok])
         row["load"] = [r["load_before"][0] for r in runs[case]]
+        row["other_load_cores"] = [r["other_load_cores_before"] for r in runs[case]]
+        row["other_cores_during"] = [r.get("other_cores_during", math.nan) for r in runs[case]]
         rows[case] = row
     sb3 = rows.get("sb3", {}).get("steady_sps", {}).get("median", math.nan)
-    for case, row in rows.items():
+    sb3_cpu = rows.get("sb3", {}).get("steady_cpu_ms_per_2048", {}).get("median", math.nan)
+    for row in rows.values():
         row["vs_sb3"] = C.ratio(row["steady_sps"]["median"], sb3)
+        row["cpu_vs_sb3"] = C.ratio(sb3_cpu, row["steady_cpu_ms_per_2048"]["median"])
         row["share_of_ceiling"] = C.ratio(row["steady_sps"]["median"], ceil.sps)
     targets = []
     if "sync" in rows:
         v = rows["sync"]["vs_sb3"]
-        targets.append({"target": f"sync >= {TARGET_SYNC:g}x SB3", "value": v,
-                        "verdict": C.verdict(v, TARGET_SYNC)})
+        targets.append(
+            {
+                "target": f"sync >= {TARGET_SYNC:g}x SB3",
+                "value": v,
+                "verdict": C.verdict(v, TARGET_SYNC),
+            }
+        )
     if "async" in rows:
         v = rows["async"]["vs_sb3"]
-        targets.append({"target": f"async >= {TARGET_ASYNC:g}x SB3", "value": v,
-                        "verdict": C.verdict(v, TARGET_ASYNC)})
+        targets.append(
+            {
+                "target": f"async >= {TARGET_ASYNC:g}x SB3",
+                "value": v,
+                "verdict": C.verdict(v, TARGET_ASYNC),
+            }
+        )
+    vs_base = {
+        m: C.ratio(rows[m]["steady_sps"]["median"], rows[f"{m}@base"]["steady_sps"]["median"])
+        for m in ("sync", "async")
+        if m in rows and f"{m}@base" in rows
+    }
     return {
+        "vs_base": vs_base,
+        "base_src": args.base_src,
         "config": {
-            "env": "Hopper-v5", "steps_per_run": args.steps, "repeats": args.repeats,
-            "warmup_updates": args.warmup, "surrogate": args.surrogate,
-            "batch": C.PAPER_BATCH, "epochs": 10, "minibatches": 32,
+            "env": "Hopper-v5",
+            "steps_per_run": args.steps,
+            "repeats": args.repeats,
+            "warmup_updates": args.warmup,
+            "surrogate": args.surrogate,
+            "batch": C.PAPER_BATCH,
+            "epochs": 10,
+            "minibatches": 32,
         },
         "rows": rows,
         "ceiling": ceil.as_dict(),
         "ceiling_samples": [r["ceiling"].as_dict() for r in runs["ceiling"] if r["ok"]],
         "targets": targets,
         "notes": res["notes"],
-        "raw": {c: [{k: v for k, v in r.items() if k not in ("ceiling", "rss_samples")}
-                    for r in runs[c]] for c in res["cases"] if c != "ceiling"},
+        "raw": {
+            c: [
+                {k: v for k, v in r.items() if k not in ("ceiling", "rss_samples")} for r in runs[c]
+            ]
+            for c in res["cases"]
+            if c != "ceiling"
+        },
     }
 
 
@@ -367,26 +443,62 @@ def print_report(s: dict[str, Any]) -> None:
         f"(start-up); trulyppo surrogate {cfg['surrogate']}"
     )
     print(f"({time.strftime('%Y-%m-%d %H:%M')}, nproc {C.CORES}, commit {C.git_commit()})\n")
-    head = ["system", "steady sps", "min-max", "vs SB3", "of ceiling", "start-up s",
-            "wall s", "sps incl start-up", "update s", "collect s", "peak RSS MB", "load"]
+    head = [
+        "system",
+        "steady sps",
+        "min-max",
+        "vs SB3",
+        "of ceiling",
+        "start-up s",
+        "wall s",
+        "sps incl start-up",
+        "update s",
+        "learner waits s",
+    ]
     body = []
     for row in s["rows"].values():
         st = row["steady_sps"]
-        body.append([
-            row["label"] + ("" if row["runs_ok"] == row["runs"] else
-                            f" ({row['runs_ok']}/{row['runs']} ok)"),
-            C.fmt(st["median"]),
-            f"{C.fmt(st['min'])}-{C.fmt(st['max'])}",
-            C.fmt(row["vs_sb3"], ".2f") + "x",
-            C.fmt(100 * row["share_of_ceiling"], ".0f") + "%",
-            C.fmt(row["startup_s"]["median"], ".1f"),
-            C.fmt(row["process_wall_s"]["median"], ".1f"),
-            C.fmt(row["total_sps_incl_startup"]["median"]),
-            C.fmt(row["update_s"]["median"], ".3f"),
-            C.fmt(row["collect_s"]["median"], ".3f"),
+        ok = "" if row["runs_ok"] == row["runs"] else f" ({row['runs_ok']}/{row['runs']} ok)"
+        body.append(
+            [
+                row["label"] + ok,
+                C.fmt(st["median"]),
+                f"{C.fmt(st['min'])}-{C.fmt(st['max'])}" if st["n"] else "n/a",
+                C.fmt(row["vs_sb3"], ".2f", "x"),
+                C.fmt(100 * row["share_of_ceiling"], ".0f", "%"),
+                C.fmt(row["startup_s"]["median"], ".1f"),
+                C.fmt(row["process_wall_s"]["median"], ".1f"),
+                C.fmt(row["total_sps_incl_startup"]["median"]),
+                C.fmt(row["update_s"]["median"], ".3f"),
+                C.fmt(row["collect_s"]["median"], ".3f"),
+            ]
+        )
+    print(C.table(head, body))
+    print(
+        "\nresources (steady state; CPU = all processes of the run: learner, actors, Ray "
+        "daemons; others' cores = what other users of the machine kept busy meanwhile):"
+    )
+    head = [
+        "system",
+        "CPU core-ms / 2048 samples",
+        "vs SB3 (CPU)",
+        "cores used",
+        "learner peak RSS MB",
+        "load (1 min) per run",
+        "others' cores per run",
+    ]
+    body = [
+        [
+            row["label"],
+            C.fmt(row["steady_cpu_ms_per_2048"]["median"]),
+            C.fmt(row["cpu_vs_sb3"], ".2f", "x"),
+            C.fmt(row["steady_cpu_cores"]["median"], ".2f"),
             C.fmt(row["peak_rss_mb"]["median"]),
             "/".join(f"{x:.1f}" for x in row["load"]),
-        ])
+            "/".join(f"{x:.1f}" for x in row["other_cores_during"]),
+        ]
+        for row in s["rows"].values()
+    ]
     print(C.table(head, body))
     c = s["ceiling"]
     print(
@@ -401,8 +513,10 @@ def print_report(s: dict[str, Any]) -> None:
         "  update s / collect s: trulyppo from updates.jsonl (collect = learner waiting for "
         "the batch); SB3 from its callback (train() / collect_rollouts())"
     )
+    for m, v in s.get("vs_base", {}).items():
+        print(f"trulyppo {m}: this tree / --base-src ({s['base_src']}) = {C.fmt(v, '.2f', 'x')}")
     for t in s["targets"]:
-        print(f"target {t['target']}: {t['verdict']} ({C.fmt(t['value'], '.2f')}x)")
+        print(f"target {t['target']}: {t['verdict']} ({C.fmt(t['value'], '.2f', 'x')})")
     for n in s["notes"]:
         print(f"note: {n}")
 
@@ -415,18 +529,25 @@ def leak_check(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     for mode in args.modes:
         C.log(f"leak check: trulyppo {mode}, {args.leak_steps} steps ({C.load_str()})")
         run_dir = work / f"leak-{mode}"
-        cmd = C.trulyppo_train_cmd(run_dir, f"leak-{mode}", args.leak_steps, mode,
-                                   surrogate=args.surrogate)
+        cmd = C.trulyppo_train_cmd(
+            run_dir, f"leak-{mode}", args.leak_steps, mode, surrogate=args.surrogate
+        )
         rc, _t, wall, sampler = C.run_logged(
-            cmd, work / f"leak-{mode}.log", args.timeout * 10, C.bench_env(),
-            sample_rss=args.leak_period,
+            cmd, work / f"leak-{mode}.log", args.timeout * 10, C.bench_env(), sample_rss=0.5
         )
         assert sampler is not None
-        samples = sampler.samples
-        t0 = samples[0][0] if samples else 0.0
-        pts = [(t - t0, mb) for t, mb in samples]
-        # warm-up: the first quarter of the run (imports, Ray, allocator growth)
-        post = [p for p in pts if p[0] >= 0.25 * wall]
+        recs = C.read_updates(run_dir)
+        cfg_path = run_dir / "config.yaml"
+        if rc != 0 or not recs or not cfg_path.exists():
+            print(f"leak check trulyppo {mode}: run failed (rc {rc})")
+            out["modes"][mode] = {"ok": False, "log_tail": C.tail(work / f"leak-{mode}.log")}
+            continue
+        # warm-up: until the end of the warm-up updates (imports, Ray, actors, first batches)
+        clock0 = cfg_path.stat().st_mtime
+        w = min(max(1, args.warmup), len(recs)) - 1
+        t_steady = clock0 + float(recs[w]["wall_time"])
+        t_end = clock0 + float(recs[-1]["wall_time"])
+        post = [(t, mb) for t, mb in sampler.samples if t_steady <= t <= t_end]
         growth = post[-1][1] - post[0][1] if len(post) >= 2 else math.nan
         slope = math.nan
         if len(post) >= 3:
@@ -434,31 +555,268 @@ def leak_check(args: argparse.Namespace, work: Path) -> dict[str, Any]:
 
             x = np.array([p[0] for p in post])
             y = np.array([p[1] for p in post])
-            slope = float(np.polyfit(x, y, 1)[0]) * 60.0  # MB per minute
+            slope = float(np.polyfit(x - x[0], y, 1)[0]) * 60.0  # MB per minute
         base = post[0][1] if post else math.nan
         flat = math.isfinite(growth) and growth <= max(10.0, 0.03 * base)
-        recs = C.read_updates(run_dir)
+        t0 = sampler.samples[0][0] if sampler.samples else 0.0
+        every = [
+            (t - t0, mb)
+            for i, (t, mb) in enumerate(sampler.samples)
+            if i % max(1, round(args.leak_period / 0.5)) == 0
+        ]
+        steady_steps = int(recs[-1]["env_steps"]) - int(recs[w]["env_steps"])
         res = {
-            "ok": rc == 0,
+            "ok": True,
             "wall_s": wall,
             "updates": len(recs),
+            "steady_steps": steady_steps,
+            "steady_seconds": t_end - t_steady,
             "peak_rss_mb": sampler.peak_mb,
             "rss_after_warmup_mb": base,
             "rss_end_mb": post[-1][1] if post else math.nan,
+            "rss_max_after_warmup_mb": max((mb for _, mb in post), default=math.nan),
             "growth_after_warmup_mb": growth,
             "slope_mb_per_min": slope,
             "flat": flat,
-            "samples": pts,
+            "samples_every_period": every,
         }
         out["modes"][mode] = res
         print(
-            f"leak check trulyppo {mode}: {len(recs)} updates in {wall:.0f} s, RSS after warm-up "
-            f"{base:.0f} MB -> end {res['rss_end_mb']:.0f} MB (growth {growth:+.1f} MB, slope "
-            f"{slope:+.2f} MB/min over {len(post)} samples every {args.leak_period:g} s), peak "
-            f"{sampler.peak_mb:.0f} MB: {'flat (no leak)' if flat else 'GROWING'}"
+            f"leak check trulyppo {mode}: {len(recs)} updates, {steady_steps} steps after "
+            f"warm-up in {t_end - t_steady:.0f} s; learner RSS {base:.1f} MB -> "
+            f"{res['rss_end_mb']:.1f} MB (growth {growth:+.1f} MB, max "
+            f"{res['rss_max_after_warmup_mb']:.1f}, slope {slope:+.2f} MB/min over {len(post)} "
+            f"samples 0.5 s apart), peak (VmHWM) {sampler.peak_mb:.1f} MB: "
+            f"{'flat (no leak)' if flat else 'GROWING'}"
         )
-        print("  RSS samples (s, MB): " + ", ".join(f"{t:.0f}:{m:.0f}" for t, m in pts))
+        print(
+            f"  RSS every {args.leak_period:g} s (s since launch: MB): "
+            + ", ".join(f"{t:.0f}: {m:.1f}" for t, m in every)
+        )
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# profile: py-spy on the learner and the actors of a running sync run
+# --------------------------------------------------------------------------------------------
+#: (category, substrings: the first category with a frame containing one of them wins)
+ACTOR_CATEGORIES: list[tuple[str, tuple[str, ...]]] = [
+    ("encode chunk", ("encode_chunk (",)),
+    ("publish chunk", ("TopicPublisher.put (",)),
+    ("weights decode", ("decode_weights (",)),
+    ("weights swap (NumpyPolicy build)", ("set_weights (",)),
+    ("waiting for weights", ("wait_for_weights (", "_take_latest (")),
+    ("simulation (env.step/reset)", ("gymnasium/",)),
+    ("inference (policy forward + sampling)", ("trulyppo/policy.py",)),
+    ("obs normalisation", ("_norm (trulyppo/rollout.py",)),
+    ("collector bookkeeping", ("Collector.collect (",)),
+]
+LEARNER_CATEGORIES: list[tuple[str, tuple[str, ...]]] = [
+    ("decode chunks", ("decode_chunk (",)),
+    ("actor health check (ray.wait)", ("_check_actors (",)),
+    ("waiting for chunks", ("BoundedInbox.get (", "_collect_sync (", "_collect_async (")),
+    ("update", ("Updater.update (",)),
+    ("batch prep (normalise, reward scale, GAE)", ("make_batch (",)),
+    ("normaliser update", ("RunningMeanStd.update (",)),
+    ("weights snapshot + encode", ("weights_message (", "encode_weights (")),
+    ("weights publish", ("WeightsBroadcaster.publish (",)),
+    ("run log", ("RunLog.write (",)),
+]
+
+
+def _classify(frames: list[str], cats: list[tuple[str, tuple[str, ...]]]) -> str:
+    for name, keys in cats:
+        if any(k in f for f in frames for k in keys):
+            return name
+    return "other"
+
+
+def parse_pyspy(
+    path: Path, main_marker: str, cats: list[tuple[str, tuple[str, ...]]]
+) -> tuple[dict[str, int], dict[str, int]]:
+    """A py-spy ``--threads --idle`` raw file -> (samples by category of the thread whose stack
+    holds ``main_marker``, active samples of the other threads by their leaf-most trulyppo or
+    library frame)."""
+    main: dict[str, int] = {}
+    others: dict[str, int] = {}
+    for line in path.read_text(errors="replace").splitlines():
+        stack, _, cnt = line.rpartition(" ")
+        if not cnt.isdigit():
+            continue
+        frames = stack.split(";")
+        n = int(cnt)
+        if any(main_marker in f for f in frames):
+            c = _classify(frames, cats)
+            main[c] = main.get(c, 0) + n
+        elif "on_sample (" in stack:
+            others["zenoh receive callback (payload copy)"] = (
+                others.get("zenoh receive callback (payload copy)", 0) + n
+            )
+    return main, others
+
+
+def profile(args: argparse.Namespace, work: Path) -> dict[str, Any]:
+    import subprocess
+
+    pyspy = shutil.which("py-spy") or str(Path(sys.executable).parent / "py-spy")
+    if not Path(pyspy).exists():
+        print("py-spy is not installed: pip install py-spy")
+        return {}
+    out_dir = Path(args.profile)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    mode = args.modes[0]
+    name = f"profile-{mode}"
+    run_dir = work / name
+    steps = args.profile_steps
+    cmd = C.trulyppo_train_cmd(run_dir, name, steps, mode, surrogate=args.surrogate)
+    logf = open(work / f"{name}.log", "w")  # noqa: SIM115
+    proc = subprocess.Popen(
+        cmd, stdout=logf, stderr=subprocess.STDOUT, env=C.bench_env(), start_new_session=True
+    )
+    try:
+        deadline = time.monotonic() + args.timeout
+        while len(C.read_updates(run_dir)) < args.warmup + 1:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(
+                    "the run ended before steady state:\n" + C.tail(work / f"{name}.log")
+                )
+            time.sleep(0.2)
+        tree = C.descendants(proc.pid)
+        actors = [p for p in tree if "RolloutActor" in C.cmdline(p)]
+        C.log(
+            f"profiling learner {proc.pid} and actors {actors} for "
+            f"{args.profile_seconds:g} s ({C.load_str()})"
+        )
+        cmds = {p: C.cmdline(p) for p in tree}
+        cpu0 = {p: C.cpu_seconds(p) for p in tree}
+        mach0 = C.machine_cpu_seconds()
+        t0 = time.time()
+        spies = []
+        for role, pid in [("learner", proc.pid)] + [
+            (f"actor-{i}", p) for i, p in enumerate(actors)
+        ]:
+            f = out_dir / f"{mode}-{role}.pyspy.txt"
+            spies.append(
+                (
+                    role,
+                    f,
+                    subprocess.Popen(
+                        [
+                            pyspy,
+                            "record",
+                            "--pid",
+                            str(pid),
+                            "--idle",
+                            "--threads",
+                            "--nonblocking",
+                            "--rate",
+                            str(args.profile_rate),
+                            "--duration",
+                            str(int(args.profile_seconds)),
+                            "--format",
+                            "raw",
+                            "-o",
+                            str(f),
+                        ],
+                        stdout=subprocess.DEVNULL,
+                        stderr=open(f.with_suffix(".log"), "w"),  # noqa: SIM115
+                    ),
+                )
+            )
+        for _, _, sp in spies:
+            sp.wait(timeout=args.profile_seconds + 60)
+        t1 = time.time()
+        cpu1 = {p: C.cpu_seconds(p) for p in tree}
+        if proc.poll() is not None:
+            raise RuntimeError("the run ended inside the profiling window: raise --profile-steps")
+        mach1 = C.machine_cpu_seconds()
+        load = C.load_average()
+        proc.wait(timeout=args.timeout)
+    finally:
+        if proc.poll() is None:
+            import signal
+
+            os.killpg(proc.pid, signal.SIGTERM)
+            proc.wait(timeout=30)
+        logf.close()
+    recs = C.read_updates(run_dir)
+    clock0 = (run_dir / "config.yaml").stat().st_mtime
+    ends = [clock0 + float(r["wall_time"]) for r in recs]
+    inside = [i for i, e in enumerate(ends) if t0 <= e <= t1]
+    if len(inside) < 2:
+        raise RuntimeError(
+            "fewer than 2 updates inside the profiling window: raise --profile-steps"
+        )
+    cycle = (ends[inside[-1]] - ends[inside[0]]) / (len(inside) - 1)
+    n_upd = (t1 - t0) / cycle
+    res: dict[str, Any] = {
+        "mode": mode,
+        "window_s": t1 - t0,
+        "cycle_s": cycle,
+        "sps": C.PAPER_BATCH / cycle,
+        "load": list(load),
+        "update_s_jsonl": C.median([recs[i]["update_seconds"] for i in inside]),
+    }
+    # wall time of the main loops, per update, by category
+    for role_kind, marker, cats in (
+        ("learner", "train (trulyppo_learner/run.py", LEARNER_CATEGORIES),
+        ("actor", "ActorLoop.run (", ACTOR_CATEGORIES),
+    ):
+        files = [f for role, f, _ in spies if role.startswith(role_kind)]
+        tot: dict[str, float] = {}
+        extra: dict[str, float] = {}
+        for f in files:
+            main, others = parse_pyspy(f, marker, cats)
+            n = sum(main.values()) or 1
+            for k, v in main.items():
+                tot[k] = tot.get(k, 0.0) + v / n * cycle / len(files)
+            for k, v in others.items():
+                extra[k] = extra.get(k, 0.0) + v / args.profile_rate / n_upd / len(files)
+        res[role_kind] = dict(sorted(tot.items(), key=lambda kv: -kv[1]))
+        res[role_kind + "_other_threads"] = extra
+    # CPU seconds per update by process role, and the rest of the machine
+    cpu: dict[str, float] = {}
+    for p in tree:
+        a, b = cpu0.get(p, math.nan), cpu1.get(p, math.nan)
+        if math.isfinite(a) and math.isfinite(b):
+            role = C.role_of(cmds.get(p, ""), proc.pid, p)
+            cpu[role] = cpu.get(role, 0.0) + (b - a) / n_upd
+    busy = (mach1[0] - mach0[0]) / n_upd
+    cpu["rest of the machine (other users)"] = busy - sum(cpu.values())
+    cpu["idle (of the machine's cores)"] = C.CORES * cycle - busy
+    res["cpu_per_update"] = cpu
+    res["files"] = [str(f) for _, f, _ in spies]
+    print_profile(res)
+    return res
+
+
+def print_profile(res: dict[str, Any]) -> None:
+    print(
+        f"\nprofile of a {res['mode']} run (py-spy --idle, {res['window_s']:.0f} s window, "
+        f"{C.load_str()}): one 2048-sample update every {1e3 * res['cycle_s']:.0f} ms "
+        f"({res['sps']:.0f} env steps/s); update_seconds in updates.jsonl "
+        f"{1e3 * res['update_s_jsonl']:.0f} ms"
+    )
+    for role in ("actor", "learner"):
+        print(
+            f"\n{role} main loop, wall ms per update"
+            f"{' (mean of the actors)' if role == 'actor' else ''}:"
+        )
+        rows = [
+            [k, f"{1e3 * v:.1f}", f"{100 * v / res['cycle_s']:.0f}%"] for k, v in res[role].items()
+        ]
+        for k, v in res[role + "_other_threads"].items():
+            rows.append([f"[other thread] {k}", f"{1e3 * v:.1f}", "cpu"])
+        print(C.table(["part", "ms/update", "share"], rows))
+    print(
+        f"\nCPU ms per update by process (2 cores = {2e3 * res['cycle_s']:.0f} core-ms per update):"
+    )
+    rows = [
+        [k, f"{1e3 * v:.1f}"]
+        for k, v in sorted(res["cpu_per_update"].items(), key=lambda kv: -kv[1])
+    ]
+    print(C.table(["process", "cpu ms/update"], rows))
+    print("raw py-spy files: " + ", ".join(res["files"]))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -469,13 +827,49 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--modes", default="sync,async", help="trulyppo modes, comma-separated")
     p.add_argument("--baselines", default="sb3,rllib", help="sb3,rllib or a subset ('' = none)")
     p.add_argument("--surrogate", default="truly-ppo", help="trulyppo surrogate")
+    p.add_argument(
+        "--quiet-wait",
+        type=float,
+        default=60.0,
+        help="before each run wait up to this many s for other load to drop",
+    )
+    p.add_argument(
+        "--quiet-threshold",
+        type=float,
+        default=0.3,
+        help="... below this many busy cores (shared machines)",
+    )
     p.add_argument("--timeout", type=float, default=900.0, help="seconds per run")
     p.add_argument("--json", metavar="FILE", default=None, help="also write results as JSON")
+    p.add_argument(
+        "--base-src",
+        default=None,
+        help="also run trulyppo from this src directory (e.g. an older commit's src/) "
+        "side by side, as the 'before'",
+    )
     p.add_argument("--work-dir", default=None, help="keep run dirs and logs here")
-    p.add_argument("--leak-check", action="store_true",
-                   help="instead: --leak-steps per mode, learner RSS every --leak-period s")
+    p.add_argument(
+        "--leak-check",
+        action="store_true",
+        help="instead: --leak-steps per mode, learner RSS every --leak-period s",
+    )
     p.add_argument("--leak-steps", type=int, default=200_000)
     p.add_argument("--leak-period", type=float, default=10.0)
+    p.add_argument(
+        "--profile",
+        metavar="DIR",
+        default=None,
+        help="instead: py-spy the learner and the actors of a run (first of --modes)"
+        " and print the breakdown per update; raw profiles go to DIR",
+    )
+    p.add_argument(
+        "--profile-steps",
+        type=int,
+        default=150 * 2048,
+        help="steps of the profiled run (enough to outlast the window at ~10k sps)",
+    )
+    p.add_argument("--profile-seconds", type=int, default=10)
+    p.add_argument("--profile-rate", type=int, default=100)
     p.add_argument("--_sb3-worker", dest="sb3_worker", default=None, help=argparse.SUPPRESS)
     p.add_argument("--_rllib-worker", dest="rllib_worker", default=None, help=argparse.SUPPRESS)
     p.add_argument("--seed", type=int, default=0, help=argparse.SUPPRESS)
@@ -495,6 +889,10 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(args.work_dir) if args.work_dir else Path(tempfile.mkdtemp(prefix="bench_train-"))
     work.mkdir(parents=True, exist_ok=True)
     try:
+        if args.profile:
+            res = profile(args, work)
+            C.write_json(args.json, res)
+            return 0
         if args.leak_check:
             res = leak_check(args, work)
             C.write_json(args.json, res)

@@ -191,26 +191,28 @@ class FlatAdam:
         self.step_count = 0
         self._tmp = np.zeros(size, dtype)
 
-    def step(self, params: np.ndarray, grad: np.ndarray) -> None:
+    def step(self, params: np.ndarray, grad: np.ndarray, scale: float = 1.0) -> None:
+        """One Adam step on the gradient ``scale * grad`` (``scale``: the grad-norm clip
+        coefficient, folded into the moment updates instead of a pass over ``grad``)."""
         self.step_count += 1
         b1, b2 = self.beta1, self.beta2
         m, v, tmp = self.m, self.v, self._tmp
         # m = b1 m + (1-b1) g ; v = b2 v + (1-b2) g^2
         m *= b1
-        np.multiply(grad, 1.0 - b1, out=tmp)
+        np.multiply(grad, (1.0 - b1) * scale, out=tmp)
         m += tmp
         v *= b2
         np.multiply(grad, grad, out=tmp)
-        tmp *= 1.0 - b2
+        tmp *= (1.0 - b2) * (scale * scale)
         v += tmp
         bc1 = 1.0 - b1**self.step_count
         bc2_sqrt = math.sqrt(1.0 - b2**self.step_count)
         # p -= lr/bc1 * m / (sqrt(v)/sqrt(bc2) + eps)
+        #    = lr*sqrt(bc2)/bc1 * m / (sqrt(v) + eps*sqrt(bc2))   (one pass fewer)
         np.sqrt(v, out=tmp)
-        tmp /= bc2_sqrt
-        tmp += self.eps
+        tmp += self.eps * bc2_sqrt
         np.divide(m, tmp, out=tmp)
-        tmp *= -self.lr / bc1
+        tmp *= -self.lr * bc2_sqrt / bc1
         params += tmp
 
     def state(self) -> dict[str, np.ndarray]:
@@ -228,9 +230,14 @@ class FlatAdam:
 
 
 class _Layer:
-    """Numpy views of one Linear layer's weight/bias and of their gradients."""
+    """Numpy views of one Linear layer's weight/bias and of their gradients.
 
-    __slots__ = ("b", "gb", "gw", "w")
+    ``wt`` is ``w.T`` for the forward pass ``x @ wt``. For the larger layers it is a
+    C-contiguous copy (``refresh()`` after every parameter change): OpenBLAS multiplies by a
+    transposed view ~1.8x slower than by a contiguous matrix at 64 x 64, more than the copy.
+    """
+
+    __slots__ = ("b", "copied", "gb", "gw", "w", "wt")
 
     def __init__(
         self,
@@ -242,10 +249,16 @@ class _Layer:
         off, shape = layout[name + ".weight"]
         n = shape[0] * shape[1]
         self.w = flat[off : off + n].reshape(shape)
+        self.copied = min(shape) >= 32
+        self.wt = np.ascontiguousarray(self.w.T) if self.copied else self.w.T
         self.gw = grad[off : off + n].reshape(shape)
         boff, bshape = layout[name + ".bias"]
         self.b = flat[boff : boff + bshape[0]]
         self.gb = grad[boff : boff + bshape[0]]
+
+    def refresh(self) -> None:
+        if self.copied:
+            np.copyto(self.wt, self.w.T)
 
 
 def _layers(model: ActorCritic, flat: np.ndarray, grad: np.ndarray, prefix: str) -> list[_Layer]:
@@ -254,13 +267,16 @@ def _layers(model: ActorCritic, flat: np.ndarray, grad: np.ndarray, prefix: str)
     return [_Layer(flat, grad, model.layout, n) for n in names]
 
 
+_add_reduce = np.add.reduce
+
+
 def _forward(layers: list[_Layer], x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
     """tanh MLP forward; returns the output and the inputs of every layer (for backward)."""
     acts = [x]
     h = x
     last = len(layers) - 1
     for i, layer in enumerate(layers):
-        h = h @ layer.w.T
+        h = h @ layer.wt
         h += layer.b
         if i < last:
             np.tanh(h, out=h)
@@ -274,15 +290,25 @@ def _backward(layers: list[_Layer], acts: list[np.ndarray], g_out: np.ndarray) -
     for i in range(len(layers) - 1, -1, -1):
         layer = layers[i]
         np.matmul(g.T, acts[i], out=layer.gw)
-        np.sum(g, axis=0, out=layer.gb)
+        _add_reduce(g, axis=0, out=layer.gb)
         if i > 0:
             g = g @ layer.w
             h = acts[i]
-            g *= 1.0 - h * h  # tanh'
+            d = h * h
+            np.subtract(1.0, d, out=d)
+            g *= d  # tanh'
 
 
 class FastUpdater:
-    """Hand-written forward/backward + flat Adam (see the module docstring)."""
+    """Hand-written forward/backward + flat Adam (see the module docstring).
+
+    Per update the batch is packed once into one [N, K] array (observations and every
+    per-sample input of the loss, plus what depends only on the behaviour policy: the
+    categorical log-softmax of the old logits). Each epoch gathers it once in permuted order, so
+    a minibatch is a contiguous row block: no per-minibatch gathers. The statistics that do not
+    steer the optimisation (policy loss, mask fraction, value loss, first-minibatch ratio/KL)
+    are evaluated once after the loop from per-step buffers, not per minibatch.
+    """
 
     def __init__(self, model: ActorCritic, settings: UpdateSettings):
         self.model = model
@@ -293,125 +319,239 @@ class FastUpdater:
         self.grad = np.zeros_like(self.flat)
         self.pi = _layers(model, self.flat, self.grad, "pi")
         self.v = _layers(model, self.flat, self.grad, "v")
+        self._copies = [layer for layer in self.pi + self.v if layer.copied]
         if self.spec.is_box:
             off, shape = model.layout["log_std"]
             self.log_std = self.flat[off : off + shape[0]]
             self.g_log_std = self.grad[off : off + shape[0]]
         self.adam = FlatAdam(self.flat.size, settings.lr, settings.adam_eps, dtype=self.dtype)
 
+    def _refresh(self) -> None:
+        for layer in self._copies:
+            layer.refresh()
+
     def forward(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(dist params [N, P], values [N]) with the current parameters."""
+        self._refresh()
         out, _ = _forward(self.pi, obs)
         if self.spec.is_box:
             out = np.concatenate([out, np.broadcast_to(self.log_std, out.shape)], axis=-1)
         v, _ = _forward(self.v, obs)
         return out, v[:, 0]
 
-    def _policy_grad(
-        self,
-        obs: np.ndarray,
-        actions: np.ndarray,
-        logp_old: np.ndarray,
-        dist_old: np.ndarray,
-        adv: np.ndarray,
-        surrogate: Surrogate,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-        """Forward + backward of the policy loss; returns (ratio, kl, objective, mask fraction)."""
-        B = obs.shape[0]
-        ent_coef = self.settings.ent_coef
-        out, acts = _forward(self.pi, obs)
-        if self.spec.is_box:
-            d = self.spec.act_dim
-            log_std = self.log_std
-            inv_std = np.exp(-log_std)
-            z = (actions - out) * inv_std
-            logp = -0.5 * (z * z).sum(-1) - log_std.sum() - 0.5 * d * D.LOG_2PI
-            ratio = np.exp(logp - logp_old)
-            mu_old, ls_old = dist_old[:, :d], dist_old[:, d:]
-            var_ratio = np.exp(2.0 * (ls_old - log_std))
-            dmu = (out - mu_old) * inv_std  # (mu_new - mu_old) / std_new
-            kl = (log_std - ls_old + 0.5 * (var_ratio + dmu * dmu) - 0.5).sum(-1)
-            dL_dr, dL_dkl = surrogate.grad(ratio, adv, kl)
-            # loss = -mean(L_t): dloss/dlogp = -dL/dr * r / B ; dloss/dkl = -dL/dkl / B
-            g_logp = (dL_dr * ratio) * (-1.0 / B)
-            g_kl = dL_dkl * (-1.0 / B)
-            gl = g_logp[:, None]
-            gk = g_kl[:, None]
-            # dlogp/dmu = z/std ; dkl/dmu = (mu-mu_old)/std^2
-            g_mu = (gl * z + gk * dmu) * inv_std
-            # dlogp/dlogstd = z^2 - 1 ; dkl/dlogstd = 1 - var_ratio - dmu^2 ; dH/dlogstd = 1
-            g_ls = (gl * (z * z - 1.0) + gk * (1.0 - var_ratio - dmu * dmu)).sum(0)
-            self.g_log_std[:] = g_ls - ent_coef
-            _backward(self.pi, acts, g_mu)
-        else:
-            n = self.spec.act_dim
-            logp_all = out - D._logsumexp(out)[:, None]
-            p = np.exp(logp_all)
-            idx = np.arange(B)
-            a = actions.astype(np.int64)
-            logp = logp_all[idx, a]
-            ratio = np.exp(logp - logp_old)
-            lp_old = dist_old - D._logsumexp(dist_old)[:, None]
-            p_old = np.exp(lp_old)
-            kl = (p_old * (lp_old - logp_all)).sum(-1)
-            dL_dr, dL_dkl = surrogate.grad(ratio, adv, kl)
-            g_logp = (dL_dr * ratio) * (-1.0 / B)
-            g_kl = dL_dkl * (-1.0 / B)
-            # dlogp/dz = onehot - p ; dkl/dz = p - p_old ; dH/dz = -p (log p + H)
-            g_z = -g_logp[:, None] * p
-            g_z[idx, a] += g_logp
-            g_z += g_kl[:, None] * (p - p_old)
-            if ent_coef:
-                H = -(p * logp_all).sum(-1)
-                g_z += (ent_coef / B) * p * (logp_all + H[:, None])
-            assert g_z.shape[1] == n
-            _backward(self.pi, acts, g_z)
-        out_eval = surrogate.evaluate(ratio, adv, kl)
-        return ratio, kl, out_eval.objective, float(out_eval.mask_fraction)
+    # --- the packed batch ----------------------------------------------------------------
+    def _pack(self, b: Batch) -> tuple[np.ndarray, dict[str, slice | int]]:
+        """One C-contiguous [N, K] array of everything a minibatch step reads, and its columns.
 
-    def _value_grad(self, obs: np.ndarray, values_old: np.ndarray, returns: np.ndarray) -> float:
-        """Forward + backward of vf_coef * mean(max((v-R)^2, (v_clip-R)^2)); returns the loss."""
+        box: obs | actions, mu_old (adjacent: read as one [B, 2, d] block) | log_std_old |
+        logp_old, values_old, returns, adv. discrete: obs | log_softmax(old logits) |
+        softmax(old logits) | logp_old, values_old, returns, adv (actions stay int64).
+        """
+        spec = self.spec
+        n = b.obs.shape[0]
+        if spec.is_box:
+            d = spec.act_dim
+            parts = [b.obs, b.actions.reshape(n, d), b.dist_old[:, :d], b.dist_old[:, d:]]
+        else:
+            lp_old = b.dist_old - D._logsumexp(b.dist_old)[:, None]
+            parts = [b.obs, lp_old, np.exp(lp_old)]
+        width = sum(p.shape[1] for p in parts)
+        packed = np.empty((n, width + 4), self.dtype)
+        cols: dict[str, slice | int] = {}
+        off = 0
+        names = ("obs", "act", "mu_old", "ls_old") if spec.is_box else ("obs", "lp_old", "p_old")
+        for name, part in zip(names, parts, strict=True):
+            packed[:, off : off + part.shape[1]] = part
+            cols[name] = slice(off, off + part.shape[1])
+            off += part.shape[1]
+        for name, col in (
+            ("logp_old", b.logp_old),
+            ("values_old", b.values_old),
+            ("returns", b.returns),
+            ("adv", b.adv),
+        ):
+            packed[:, off] = col
+            cols[name] = off
+            off += 1
+        return packed, cols
+
+    # --- one minibatch step --------------------------------------------------------------
+    def _box_policy_grad(
+        self,
+        mb: np.ndarray,
+        cols: dict[str, slice | int],
+        surrogate: Surrogate,
+        ratio: np.ndarray,
+        kl: np.ndarray,
+    ) -> None:
+        """Forward + backward of the Gaussian policy loss; writes ``ratio`` and ``kl``."""
+        B = mb.shape[0]
+        d = self.spec.act_dim
+        obs = mb[:, cols["obs"]]
+        adv = mb[:, cols["adv"]]
+        mu, acts = _forward(self.pi, obs)
+        log_std = self.log_std
+        inv_std = np.exp(-log_std)
+        ls_sum = float(log_std.sum())
+        # [actions, mu_old] - mu, scaled: Z[:, 0] = z = (a - mu)/std, Z[:, 1] = -(mu - mu_old)/std
+        a0 = cols["act"].start  # type: ignore[union-attr]
+        Z = mb[:, a0 : a0 + 2 * d].reshape(B, 2, d) - mu[:, None, :]
+        Z *= inv_std
+        Z2 = Z * Z
+        S = _add_reduce(Z2, axis=2)  # [B, 2]: |z|^2, |mu - mu_old|^2/std^2
+        # ratio = exp(logp - logp_old), logp = -|z|^2/2 - sum(log_std) - d/2 log(2 pi)
+        np.multiply(S[:, 0], -0.5, out=ratio)
+        ratio -= mb[:, cols["logp_old"]]
+        ratio -= ls_sum + 0.5 * d * D.LOG_2PI
+        np.exp(ratio, out=ratio)
+        # kl = sum_j (ls - ls_old) + var_ratio/2 + dmu^2/2 - 1/2, var_ratio = exp(2 (ls_old - ls))
+        dls = log_std - mb[:, cols["ls_old"]]
+        var_ratio = np.multiply(dls, -2.0)
+        np.exp(var_ratio, out=var_ratio)
+        t = var_ratio * 0.5
+        t += dls
+        _add_reduce(t, axis=1, out=kl)
+        S1 = S[:, 1] * 0.5
+        kl += S1
+        kl -= 0.5 * d
+        dL_dr, dL_dkl = surrogate.grad(ratio, adv, kl)
+        # loss = -mean(L_t): G[:, 0] = dloss/dlogp = -dL/dr * r / B ; G[:, 1] = -dloss/dkl
+        G = np.empty((B, 2), self.dtype)
+        np.multiply(dL_dr, ratio, out=G[:, 0])
+        G[:, 0] *= -1.0 / B
+        np.multiply(dL_dkl, 1.0 / B, out=G[:, 1])
+        # dlogp/dmu = z/std ; dkl/dmu = (mu - mu_old)/std^2  ->  g_mu = sum_k G_k Z_k / std
+        GZ = Z * G[:, :, None]
+        g_mu = _add_reduce(GZ, axis=1)
+        g_mu *= inv_std
+        # dlogp/dls = z^2 - 1 ; dkl/dls = 1 - var_ratio - dmu^2 ; dH/dls = 1
+        # g_ls = sum_{i,k} G_ik Z2_ik + G[:, 1] @ var_ratio - sum(G) - ent_coef
+        g_ls = self.g_log_std
+        np.dot(G.reshape(-1), Z2.reshape(2 * B, d), out=g_ls)
+        g_ls += G[:, 1] @ var_ratio
+        g_ls -= float(G.sum()) + self.settings.ent_coef
+        _backward(self.pi, acts, g_mu)
+
+    def _discrete_policy_grad(
+        self,
+        mb: np.ndarray,
+        a: np.ndarray,
+        cols: dict[str, slice | int],
+        surrogate: Surrogate,
+        ratio: np.ndarray,
+        kl: np.ndarray,
+    ) -> None:
+        """Forward + backward of the categorical policy loss; writes ``ratio`` and ``kl``."""
+        B = mb.shape[0]
+        ent_coef = self.settings.ent_coef
+        obs = mb[:, cols["obs"]]
+        adv = mb[:, cols["adv"]]
+        lp_old = mb[:, cols["lp_old"]]
+        p_old = mb[:, cols["p_old"]]
+        out, acts = _forward(self.pi, obs)
+        logp_all = out - D._logsumexp(out)[:, None]
+        p = np.exp(logp_all)
+        idx = np.arange(B)
+        logp = logp_all[idx, a]
+        np.subtract(logp, mb[:, cols["logp_old"]], out=ratio)
+        np.exp(ratio, out=ratio)
+        _add_reduce(p_old * (lp_old - logp_all), axis=1, out=kl)
+        dL_dr, dL_dkl = surrogate.grad(ratio, adv, kl)
+        g_logp = (dL_dr * ratio) * (-1.0 / B)
+        g_kl = dL_dkl * (-1.0 / B)
+        # dlogp/dz = onehot - p ; dkl/dz = p - p_old ; dH/dz = -p (log p + H)
+        g_z = -g_logp[:, None] * p
+        g_z[idx, a] += g_logp
+        g_z += g_kl[:, None] * (p - p_old)
+        if ent_coef:
+            H = -(p * logp_all).sum(-1)
+            g_z += (ent_coef / B) * p * (logp_all + H[:, None])
+        _backward(self.pi, acts, g_z)
+
+    def _value_grad(self, mb: np.ndarray, cols: dict[str, slice | int], loss: np.ndarray) -> None:
+        """Forward + backward of vf_coef * mean(max((v-R)^2, (v_clip-R)^2)); writes the
+        per-sample max(...) into ``loss``."""
         s = self.settings
-        B = obs.shape[0]
-        out, acts = _forward(self.v, obs)
+        B = mb.shape[0]
+        c = s.value_clip
+        out, acts = _forward(self.v, mb[:, cols["obs"]])
         v = out[:, 0]
+        values_old = mb[:, cols["values_old"]]
+        returns = mb[:, cols["returns"]]
         dv = v - values_old
-        dv_clip = np.clip(dv, -s.value_clip, s.value_clip)
+        dv_clip = np.minimum(np.maximum(dv, -c), c)
         err = v - returns
-        err_clip = values_old + dv_clip - returns
+        err_clip = dv_clip + values_old
+        err_clip -= returns
         l1, l2 = err * err, err_clip * err_clip
-        use_unclipped = l1 >= l2
-        # torch.clamp passes gradient on the closed interval [-c, c]
-        inside = np.abs(dv) <= s.value_clip
-        g = np.where(use_unclipped, err, np.where(inside, err_clip, 0.0))
+        np.maximum(l1, l2, out=loss)
+        # torch.clamp passes gradient on the closed interval [-c, c], i.e. where clip(dv) == dv
+        err_clip *= dv_clip == dv
+        g = np.where(l1 >= l2, err, err_clip)
         g *= 2.0 * s.vf_coef / B
-        _backward(self.v, acts, g[:, None].astype(self.dtype, copy=False))
-        return float(np.maximum(l1, l2).mean())
+        _backward(self.v, acts, g[:, None])
 
     def update(self, batch: Batch, surrogate: Surrogate, rng: np.random.Generator) -> UpdateStats:
         s = self.settings
         b = batch.cast(self.dtype)
-        pl_sum = vl_sum = mf_sum = gn_sum = 0.0
-        steps = 0
-        first_dev = first_kl = 0.0
-        for idx in minibatch_indices(len(b), s.minibatches, s.epochs, rng):
-            ratio, kl, obj, mf = self._policy_grad(
-                b.obs[idx], b.actions[idx], b.logp_old[idx], b.dist_old[idx], b.adv[idx], surrogate
-            )
-            vl = self._value_grad(b.obs[idx], b.values_old[idx], b.returns[idx])
-            gnorm = float(np.sqrt(np.dot(self.grad, self.grad)))
-            coef = s.max_grad_norm / (gnorm + 1e-6)
-            if coef < 1.0:
-                self.grad *= coef
-            self.adam.step(self.flat, self.grad)
-            if steps == 0:
-                first_dev = float(np.abs(ratio - 1.0).max())
-                first_kl = float(kl.max())
-            pl_sum -= float(obj.mean())
-            vl_sum += vl
-            mf_sum += mf
-            gn_sum += gnorm
-            steps += 1
+        n = len(b)
+        size = n // s.minibatches
+        if size < 1:
+            raise ValueError(f"batch of {n} samples cannot make {s.minibatches} minibatches")
+        packed, cols = self._pack(b)
+        box = self.spec.is_box
+        actions_int = None if box else np.ascontiguousarray(b.actions, np.int64)
+        steps = s.epochs * s.minibatches
+        used = s.minibatches * size
+        # per-step buffers of the deferred statistics
+        ratio_buf = np.empty((steps, size), self.dtype)
+        kl_buf = np.empty((steps, size), self.dtype)
+        vloss_buf = np.empty((steps, size), self.dtype)
+        adv_buf = np.empty((s.epochs, used), self.dtype)
+        gn_sum = 0.0
+        grad, flat, adam = self.grad, self.flat, self.adam
+        max_norm = s.max_grad_norm
+        copies = self._copies
+        self._refresh()  # the parameters may have been loaded since
+        k = 0
+        for epoch in range(s.epochs):
+            # the permutation minibatch_indices() draws: same generator sequence as before
+            perm = rng.permutation(n)
+            P = packed.take(perm, axis=0)
+            A = None if actions_int is None else actions_int.take(perm)
+            adv_buf[epoch] = P[:used, cols["adv"]]
+            for i in range(s.minibatches):
+                lo, hi = i * size, (i + 1) * size
+                mb = P[lo:hi]
+                if box:
+                    self._box_policy_grad(mb, cols, surrogate, ratio_buf[k], kl_buf[k])
+                else:
+                    assert A is not None
+                    self._discrete_policy_grad(
+                        mb, A[lo:hi], cols, surrogate, ratio_buf[k], kl_buf[k]
+                    )
+                self._value_grad(mb, cols, vloss_buf[k])
+                gnorm = math.sqrt(float(np.dot(grad, grad)))
+                coef = max_norm / (gnorm + 1e-6)
+                adam.step(flat, grad, coef if coef < 1.0 else 1.0)
+                for layer in copies:
+                    layer.refresh()
+                gn_sum += gnorm
+                k += 1
+        # the statistics, from the per-step buffers (the surrogate is elementwise)
+        r_all, a_all, k_all = ratio_buf.reshape(-1), adv_buf.reshape(-1), kl_buf.reshape(-1)
+        obj_means = surrogate.objective(r_all, a_all, k_all).reshape(steps, size).mean(axis=1)
+        mask_means = np.mean(
+            surrogate.mask(r_all, a_all, k_all).reshape(steps, size), axis=1, dtype=self.dtype
+        )
+        pl_sum = vl_sum = mf_sum = 0.0
+        for j in range(steps):
+            pl_sum -= float(obj_means[j])
+            mf_sum += float(mask_means[j])
+        for x in vloss_buf.mean(axis=1):
+            vl_sum += float(x)
+        first_dev = float(np.abs(ratio_buf[0] - 1.0).max())
+        first_kl = float(kl_buf[0].max())
         dist_new, values_new = self.forward(b.obs)
         diag = diagnostics(
             self.spec,
