@@ -524,13 +524,20 @@ def test_live_scrape_has_the_whole_contract_with_sane_values(live: LiveRun) -> N
     for name in (
         "trulyppo_updates_total",
         "trulyppo_env_steps_total",
-        "trulyppo_trajectory_chunks_total",
         "trulyppo_weights_published_total",
         "trulyppo_update_duration_seconds_count",
         "trulyppo_collect_duration_seconds_count",
     ):
         assert second.get(name) > first.get(name), name
     assert second.get("trulyppo_policy_version") > first.get("trulyppo_policy_version")
+    # chunks are counted on arrival, before their update: a scrape can fall between the two,
+    # so the chunk counter need not have moved, but it always covers every finished update
+    for scrape in (first, second):
+        chunks, updates = (
+            scrape.get("trulyppo_trajectory_chunks_total"),
+            scrape.get("trulyppo_updates_total"),
+        )
+        assert chunks >= 2 * updates, (chunks, updates)
 
 
 def check_values(s: Scrape, live: LiveRun) -> None:
