@@ -31,9 +31,9 @@ from __future__ import annotations
 import math
 import re
 from collections import OrderedDict
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, Final
+from typing import Any, Final, TypeVar
 
 import msgpack
 import numpy as np
@@ -518,6 +518,20 @@ class _Hooks:
         raise _Reject(R_EXT_TYPE, f"ext type {code}")
 
 
+_T = TypeVar("_T")
+
+
+def _guarded(validate: Callable[..., _T], obj: Any, *args: Any) -> _T:
+    """Run a validator; any exception but WireError is a validator bug, and a bug in the
+    validator must not crash the learner: it becomes a ``malformed`` rejection (``unexpected``)."""
+    try:
+        return validate(obj, *args)
+    except WireError:
+        raise
+    except Exception as exc:
+        raise WireError(R_MALFORMED, f"{type(exc).__name__}", unexpected=True) from exc
+
+
 def _unpack(data: Any, *, max_bytes: int, max_map_len: int, max_array_len: int, depth: int) -> Any:
     try:
         view = memoryview(data)
@@ -723,12 +737,7 @@ def decode_chunk(
         max_array_len=MAX_NDIM,
         depth=CHUNK_DEPTH,
     )
-    try:
-        return _validate_chunk(obj, spec, actor_id, max_policy_version)
-    except WireError:
-        raise
-    except Exception as exc:  # safety net: a validator bug must not crash the learner
-        raise WireError(R_MALFORMED, f"{type(exc).__name__}", unexpected=True) from exc
+    return _guarded(_validate_chunk, obj, spec, actor_id, max_policy_version)
 
 
 def _validate_chunk(
@@ -940,12 +949,7 @@ def decode_weights(
         max_array_len=MAX_NDIM,
         depth=WEIGHTS_DEPTH,
     )
-    try:
-        return _validate_weights(obj, run_id, max_bytes, max_policy_version, copy)
-    except WireError:
-        raise
-    except Exception as exc:  # safety net
-        raise WireError(R_MALFORMED, f"{type(exc).__name__}", unexpected=True) from exc
+    return _guarded(_validate_weights, obj, run_id, max_bytes, max_policy_version, copy)
 
 
 def _array_dict(
@@ -1018,28 +1022,29 @@ def decode_control(
     obj = _unpack(
         data, max_bytes=max_bytes, max_map_len=MAX_CONTROL_MAP_LEN, max_array_len=0, depth=1
     )
-    try:
-        msg = _envelope(obj, CONTROL_KINDS, run_id, _CONTROL_FIELDS)
-        actor = _actor_id(msg[F_ACTOR_ID], actor_id)
-        pid = _int(msg, F_PID)
-        if not 0 <= pid <= MAX_PID:
-            raise WireError(R_MAGNITUDE, f"pid {pid} out of range")
-        version = _policy_version(
-            _int(msg, F_POLICY_VERSION), max_policy_version, minimum=NO_POLICY_VERSION
-        )
-        raw_time = msg[F_TIME]
-        if type(raw_time) not in (float, int):
-            raise WireError(R_TYPE, f"{F_TIME} must be a number")
-        when = float(raw_time)
-        if not math.isfinite(when):
-            raise WireError(R_NON_FINITE, f"{F_TIME} is not finite")
-        if not 0.0 <= when <= MAX_TIME:
-            raise WireError(R_MAGNITUDE, f"{F_TIME} out of range")
-        return ControlMessage(msg[F_KIND], run_id, actor, pid, version, when)
-    except WireError:
-        raise
-    except Exception as exc:  # safety net
-        raise WireError(R_MALFORMED, f"{type(exc).__name__}", unexpected=True) from exc
+    return _guarded(_validate_control, obj, run_id, max_policy_version, actor_id)
+
+
+def _validate_control(
+    obj: Any, run_id: str, max_policy_version: int | None, actor_id: str | None
+) -> ControlMessage:
+    msg = _envelope(obj, CONTROL_KINDS, run_id, _CONTROL_FIELDS)
+    actor = _actor_id(msg[F_ACTOR_ID], actor_id)
+    pid = _int(msg, F_PID)
+    if not 0 <= pid <= MAX_PID:
+        raise WireError(R_MAGNITUDE, f"pid {pid} out of range")
+    version = _policy_version(
+        _int(msg, F_POLICY_VERSION), max_policy_version, minimum=NO_POLICY_VERSION
+    )
+    raw_time = msg[F_TIME]
+    if type(raw_time) not in (float, int):
+        raise WireError(R_TYPE, f"{F_TIME} must be a number")
+    when = float(raw_time)
+    if not math.isfinite(when):
+        raise WireError(R_NON_FINITE, f"{F_TIME} is not finite")
+    if not 0.0 <= when <= MAX_TIME:
+        raise WireError(R_MAGNITUDE, f"{F_TIME} out of range")
+    return ControlMessage(msg[F_KIND], run_id, actor, pid, version, when)
 
 
 # ------------------------------------------------------------------------------------------------
