@@ -739,6 +739,22 @@ def busy_cores(seconds: float = 1.0) -> float:
     return (b1 - b0) / max(t1 - t0, 1e-9) * CORES
 
 
+def add_quiet_args(p: Any) -> None:
+    """--quiet-wait / --quiet-threshold, the arguments of :func:`wait_quiet`, for an argparser."""
+    p.add_argument(
+        "--quiet-wait",
+        type=float,
+        default=60.0,
+        help="before each run wait up to this many s for other load to drop",
+    )
+    p.add_argument(
+        "--quiet-threshold",
+        type=float,
+        default=0.3,
+        help="... below this many busy cores (shared machines)",
+    )
+
+
 def wait_quiet(threshold: float, max_wait: float, sample: float = 1.0) -> float:
     """On a shared machine: wait (at most ``max_wait`` s) until the other load keeps fewer
     than ``threshold`` cores busy, measured over ``sample`` s. Returns the last measured

@@ -521,18 +521,7 @@ def main(argv: list[str] | None = None) -> int:
         help="actor counts of the collection-alone part ('' to skip)",
     )
     p.add_argument("--window", type=float, default=15.0, help="collection-alone window (s)")
-    p.add_argument(
-        "--quiet-wait",
-        type=float,
-        default=60.0,
-        help="before each run wait up to this many s for other load to drop",
-    )
-    p.add_argument(
-        "--quiet-threshold",
-        type=float,
-        default=0.3,
-        help="... below this many busy cores (shared machines)",
-    )
+    C.add_quiet_args(p)
     p.add_argument("--timeout", type=float, default=900.0)
     p.add_argument("--png", default=str(C.ROOT / "docs" / "images" / "scaling.png"))
     p.add_argument("--json", metavar="FILE", default=None)

@@ -827,18 +827,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--modes", default="sync,async", help="trulyppo modes, comma-separated")
     p.add_argument("--baselines", default="sb3,rllib", help="sb3,rllib or a subset ('' = none)")
     p.add_argument("--surrogate", default="truly-ppo", help="trulyppo surrogate")
-    p.add_argument(
-        "--quiet-wait",
-        type=float,
-        default=60.0,
-        help="before each run wait up to this many s for other load to drop",
-    )
-    p.add_argument(
-        "--quiet-threshold",
-        type=float,
-        default=0.3,
-        help="... below this many busy cores (shared machines)",
-    )
+    C.add_quiet_args(p)
     p.add_argument("--timeout", type=float, default=900.0, help="seconds per run")
     p.add_argument("--json", metavar="FILE", default=None, help="also write results as JSON")
     p.add_argument(
