@@ -353,7 +353,7 @@ class FastUpdater:
             d = spec.act_dim
             parts = [b.obs, b.actions.reshape(n, d), b.dist_old[:, :d], b.dist_old[:, d:]]
         else:
-            lp_old = b.dist_old - D._logsumexp(b.dist_old)[:, None]
+            lp_old = D.categorical_log_softmax(b.dist_old)
             parts = [b.obs, lp_old, np.exp(lp_old)]
         width = sum(p.shape[1] for p in parts)
         packed = np.empty((n, width + 4), self.dtype)
@@ -449,7 +449,7 @@ class FastUpdater:
         lp_old = mb[:, cols["lp_old"]]
         p_old = mb[:, cols["p_old"]]
         out, acts = _forward(self.pi, obs)
-        logp_all = out - D._logsumexp(out)[:, None]
+        logp_all = D.categorical_log_softmax(out)
         p = np.exp(logp_all)
         idx = np.arange(B)
         logp = logp_all[idx, a]
