@@ -56,8 +56,17 @@ def report(dirs: Sequence[Path]) -> list[str]:
     by: dict[tuple[str, str], list[RunResult]] = {}
     for r in sorted(runs, key=lambda r: (r.env_id, r.label, r.seed)):
         by.setdefault((r.env_id, r.label), []).append(r)
-    out = ["# Reproduction statistics", "", "Produced by `python scripts/reproduction_stats.py "
-           + " ".join(str(d) for d in dirs) + "`. Mean over seeds (per-seed values).", ""]
+    for (env, label), rs in by.items():
+        if len({r.total_steps for r in rs}) > 1:
+            raise SystemExit(f"{env} {label}: runs of different lengths; give one grid at a time")
+    out = [
+        "# Reproduction statistics",
+        "",
+        "Produced by `python scripts/reproduction_stats.py "
+        + " ".join(str(d) for d in dirs)
+        + "`. Mean over seeds (per-seed values).",
+        "",
+    ]
     out += [
         "## Mean return in [250k, 300k)",
         "",
@@ -133,7 +142,49 @@ def report(dirs: Sequence[Path]) -> list[str]:
             f"{_fmt(share, 2) if share else '—'} | {_fmt(klm, 4)} | {_fmt(klx, 3)} | "
             f"{_fmt(ent, 2)} |"
         )
+    out += _versus_ppo(by)
     out.append("")
+    return out
+
+
+def _to_threshold(rs: list[RunResult], threshold: float) -> list[float]:
+    """Evaluation timesteps (x1000) to the threshold per seed; a seed that never gets there
+    counts as the whole budget (the slowest possible), so it still enters the test."""
+    out = []
+    for r in rs:
+        t = M.timesteps_to_threshold(r.eval_steps, r.eval_returns, threshold)
+        out.append((t if t is not None else float(r.total_steps)) / 1000)
+    return out
+
+
+def _versus_ppo(by: dict[tuple[str, str], list[RunResult]]) -> list[str]:
+    """Each variant against ppo on the same env: the difference in the two measures (from the
+    deterministic evaluations) and an exact permutation test over seeds."""
+    out = [
+        "",
+        "## Against ppo: difference over seeds and exact permutation p (evaluations)",
+        "",
+        "| env | variant | seeds | last 40 %: diff | p | timesteps to threshold (x1000): "
+        "diff of medians | p |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for (env, label), rs in by.items():
+        base = by.get((env, "ppo"))
+        if label == "ppo" or not base:
+            continue
+        last = [M.last_fraction_mean(r.eval_steps, r.eval_returns, r.total_steps) for r in rs]
+        ref = [M.last_fraction_mean(r.eval_steps, r.eval_returns, r.total_steps) for r in base]
+        cells = [f"{np.mean(last) - np.mean(ref):+.0f}", f"{M.permutation_p(last, ref):.2f}"]
+        thr = M.threshold_of(env)
+        if thr is not None:
+            ours, theirs = _to_threshold(rs, thr), _to_threshold(base, thr)
+            cells += [
+                f"{np.median(ours) - np.median(theirs):+.0f}",
+                f"{M.permutation_p(ours, theirs):.2f}",
+            ]
+        else:
+            cells += ["—", "—"]
+        out.append(f"| {env} | {label} | {len(rs)} vs {len(base)} | " + " | ".join(cells) + " |")
     return out
 
 

@@ -17,6 +17,7 @@ Pure functions of plain sequences: numpy and the standard library only.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -143,6 +144,30 @@ def window_mean(steps: Sequence[float], values: Sequence[float], lo: float, hi: 
     y = np.asarray(values, np.float64)
     keep = (x >= lo) & (x < hi) & np.isfinite(y)
     return float(y[keep].mean()) if keep.any() else math.nan
+
+
+def permutation_p(a: Sequence[float], b: Sequence[float]) -> float:
+    """Two-sided exact permutation test of a difference in means: the share of the ways of
+    splitting the pooled values into groups of ``len(a)`` and ``len(b)`` whose difference in means
+    is at least as large in magnitude as the observed one. With 5 seeds a side there are 252
+    splits, so the smallest possible p is 2/252 ~ 0.008; no distributional assumption (returns
+    over seeds are far from normal)."""
+    x = np.asarray([*a, *b], np.float64)
+    n, m = len(a), len(b)
+    if n == 0 or m == 0:
+        raise ValueError("both groups need at least one value")
+    if math.comb(n + m, n) > 1_000_000:
+        raise ValueError(f"{n}+{m} values: too many splits for an exact test")
+    observed = abs(float(np.mean(a)) - float(np.mean(b)))
+    total = float(x.sum())
+    hits = splits = 0
+    for idx in itertools.combinations(range(n + m), n):
+        sa = float(x[list(idx)].sum())
+        diff = abs(sa / n - (total - sa) / m)
+        splits += 1
+        # rounding must not decide a tie with the observed split itself
+        hits += diff >= observed - 1e-9 * max(1.0, observed)
+    return hits / splits
 
 
 @dataclass(frozen=True)

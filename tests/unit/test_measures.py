@@ -135,3 +135,19 @@ def test_thresholds_and_paper_table_cover_the_same_tasks() -> None:
     assert M.threshold_of("Reacher-v5") == -5.0
     assert M.threshold_of("CartPole-v1") is None
     assert M.PAPER_RESULTS["Hopper"]["truly-ppo"] == (166, 3263.7)
+
+
+def test_permutation_p_hand_counted() -> None:
+    # [1, 2] vs [3, 4]: of the C(4,2) = 6 splits, |diff| >= 2 for {1,2}|{3,4} and {3,4}|{1,2}
+    assert M.permutation_p([1.0, 2.0], [3.0, 4.0]) == pytest.approx(2 / 6)
+    # fully separated 5 vs 5: only the two extreme splits, 2/252
+    assert M.permutation_p([1, 2, 3, 4, 5], [6, 7, 8, 9, 10]) == pytest.approx(2 / 252)
+    # identical groups: every split is at least as extreme as a zero difference
+    assert M.permutation_p([1.0, 1.0], [1.0, 1.0]) == 1.0
+
+
+def test_permutation_p_is_symmetric_and_rejects_empty_groups() -> None:
+    a, b = [3220.4, 3025.8, 1941.9], [2346.9, 3351.6, 1452.9]
+    assert M.permutation_p(a, b) == M.permutation_p(b, a)
+    with pytest.raises(ValueError, match="at least one"):
+        M.permutation_p([], [1.0])
