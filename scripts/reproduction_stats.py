@@ -158,19 +158,24 @@ def _to_threshold(rs: list[RunResult], threshold: float) -> list[float]:
 
 
 def _versus_ppo(by: dict[tuple[str, str], list[RunResult]]) -> list[str]:
-    """Each variant against ppo on the same env: the difference in the two measures (from the
+    """Each variant against its reference on the same env: a variant with overrides
+    (``truly-ppo (alpha=20)``) against its own surrogate without them, on the seeds both have
+    (an ablation); a plain surrogate against ppo. The difference in the two measures (from the
     deterministic evaluations) and an exact permutation test over seeds."""
     out = [
         "",
-        "## Against ppo: difference over seeds and exact permutation p (evaluations)",
+        "## Against the reference: difference over seeds and exact permutation p (evaluations)",
         "",
-        "| env | variant | seeds | last 40 %: diff | p | timesteps to threshold (x1000): "
-        "diff of medians | p |",
-        "|---|---|---|---|---|---|---|",
+        "| env | variant | reference | seeds | last 40 %: diff | p "
+        "| timesteps to threshold (x1000): diff of medians | p |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for (env, label), rs in by.items():
-        base = by.get((env, "ppo"))
-        if label == "ppo" or not base:
+        ablation = " (" in label
+        ref_label = label.split(" (")[0] if ablation else "ppo"
+        seeds = {r.seed for r in rs}
+        base = [r for r in by.get((env, ref_label), []) if not ablation or r.seed in seeds]
+        if label == ref_label or not base:
             continue
         last = [M.last_fraction_mean(r.eval_steps, r.eval_returns, r.total_steps) for r in rs]
         ref = [M.last_fraction_mean(r.eval_steps, r.eval_returns, r.total_steps) for r in base]
@@ -184,7 +189,11 @@ def _versus_ppo(by: dict[tuple[str, str], list[RunResult]]) -> list[str]:
             ]
         else:
             cells += ["—", "—"]
-        out.append(f"| {env} | {label} | {len(rs)} vs {len(base)} | " + " | ".join(cells) + " |")
+        out.append(
+            f"| {env} | {label} | {ref_label} | {len(rs)} vs {len(base)} | "
+            + " | ".join(cells)
+            + " |"
+        )
     return out
 
 
