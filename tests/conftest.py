@@ -134,11 +134,16 @@ def find_tool(name: str) -> str | None:
     return shutil.which(name, path=path)
 
 
+def in_ci() -> bool:
+    """CI=true (set by .ci/run) or any other truthy spelling CI systems use (1, yes)."""
+    return os.environ.get("CI", "").strip().lower() in {"true", "1", "yes", "on"}
+
+
 def needs_tool(name: str, why: str) -> pytest.MarkDecorator:
     """Skip a test when ``name`` is missing, except in CI (``CI=true``, set by .ci/run), where a
     missing tool fails the run instead: a whole capability must never skip silently there."""
     missing = find_tool(name) is None
-    if missing and os.environ.get("CI", "").lower() == "true":
+    if missing and in_ci():
         return pytest.mark.usefixtures("_fail_missing_tool_" + name.replace("-", "_"))
     return pytest.mark.skipif(missing, reason=f"needs {name} ({why})")
 

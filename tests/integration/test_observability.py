@@ -36,7 +36,7 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
-from tests.conftest import find_tool, free_port
+from tests.conftest import find_tool, free_port, in_ci
 from tests.unit.test_dashboard import (
     NAME_RE,
     alert_rules,
@@ -639,7 +639,7 @@ def prometheus(
 ) -> Iterator[tuple[int, subprocess.Popen[bytes]]]:
     """A real Prometheus on a free loopback port scraping the live learner every second."""
     if PROMETHEUS is None:
-        if os.environ.get("CI", "").lower() == "true":  # setup-dev.sh provides it: CI fails
+        if in_ci():  # setup-dev.sh provides it: CI fails
             pytest.fail("prometheus not installed in CI (scripts/setup-dev.sh installs it)")
         pytest.skip("prometheus not installed (Debian package `prometheus`)")
     tmp = tmp_path_factory.mktemp("prometheus")

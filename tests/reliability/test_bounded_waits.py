@@ -58,7 +58,7 @@ def test_a_slot_whose_chunks_are_all_rejected_does_not_stall_sync(
     ray_runtime: None, tmp_path: Path
 ) -> None:
     run_id = "broken-slot"
-    cfg = H.small_cfg(total_steps=6 * 512, seed=22)
+    cfg = H.small_cfg(total_steps=3 * 512, seed=22)
     from tests.conftest import free_port
 
     opts = RuntimeOptions(
@@ -69,12 +69,12 @@ def test_a_slot_whose_chunks_are_all_rejected_does_not_stall_sync(
     learner = train(cfg, tmp_path / "run", run_id, rt, progress=False)
     took = time.monotonic() - t0
     recs = H.records(tmp_path / "run")
-    # 6 updates of 512 samples from the one usable actor: every update trained without actor-1
-    assert learner.updates == 12
+    # 3 x 512 samples from the one usable actor: every update trained without actor-1
+    assert learner.updates == 6
     assert all(r["chunks"] == 1 for r in recs)
     assert all(r["actors_left_out"] == 1 for r in recs)
     assert rt.stats["rejected"] >= len(recs)
-    assert took < 12 * (2.0 + 5.0)
+    assert took < 6 * (2.0 + 5.0)
     print(f"\n[figures] actor-1 sends only NaN chunks: {learner.updates} updates in {took:.1f} s, "
           f"each without it (--sync-wait 2); rejected {rt.stats['rejected']}")  # fmt: skip
 

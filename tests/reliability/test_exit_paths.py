@@ -58,7 +58,8 @@ def cluster_beside() -> Iterator[str]:
     yield marker.read_text().strip()
     os.killpg(proc.pid, signal.SIGTERM)
     try:
-        proc.wait(timeout=20)
+        # `ray start --block` takes ~20 s to act on SIGTERM; the cluster only has to be gone
+        proc.wait(timeout=5)
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
 
@@ -91,9 +92,12 @@ def test_a_local_run_works_after_a_stale_cluster_file(tmp_path: Path) -> None:
     assert len(_updates(tmp_path / "run")) == 2
 
 
-@pytest.mark.parametrize(("sig", "code"), [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+# the resume after a stop is the same path for both signals: SIGTERM's run checks it
+@pytest.mark.parametrize(
+    ("sig", "code", "resume"), [(signal.SIGTERM, 143, True), (signal.SIGINT, 130, False)]
+)
 def test_a_signal_stops_cleanly_and_the_run_resumes(
-    tmp_path: Path, sig: signal.Signals, code: int
+    tmp_path: Path, sig: signal.Signals, code: int, resume: bool
 ) -> None:
     run = tmp_path / "run"
     total = 14 * 512  # long enough to be stopped mid-run, short enough to finish on resume
@@ -119,6 +123,10 @@ def test_a_signal_stops_cleanly_and_the_run_resumes(
     ckpts = sorted((run / "checkpoints").glob("ckpt-*.pt"))
     assert ckpts[-1].name == f"ckpt-{n:08d}.pt"  # the last complete update, and logs to it
     assert n < 14, "the run finished before the signal"
+    print(f"\n[figures] {sig.name}: exit {proc.returncode} {took:.1f} s after the signal, "
+          f"final checkpoint at update {n}")  # fmt: skip
+    if not resume:
+        return
     res = subprocess.run(
         [TRULYPPO, "train", "--resume", str(run), "--metrics-port", "0", "--no-progress",
          "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}"],
@@ -126,8 +134,6 @@ def test_a_signal_stops_cleanly_and_the_run_resumes(
     )  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]
     assert [u["update"] for u in _updates(run)] == list(range(1, 15))  # no gap, no duplicate
-    print(f"\n[figures] {sig.name}: exit {proc.returncode} {took:.1f} s after the signal, "
-          f"final checkpoint at update {n}")  # fmt: skip
 
 
 @pytest.mark.parametrize(

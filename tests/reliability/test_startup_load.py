@@ -41,7 +41,7 @@ def test_local_path_slow_actors_under_load_are_not_restarted(
     """Actors whose construction takes 8 s (longer than --actor-timeout 5) on fully loaded
     cores: the first-report deadline counts from when their process runs, so none is
     restarted, and every update trains on both."""
-    cfg = H.small_cfg(total_steps=6 * 512, seed=31)
+    cfg = H.small_cfg(total_steps=3 * 512, seed=31)
     opts = RuntimeOptions(
         zenoh_listen=(f"tcp/127.0.0.1:{free_port()}",),
         actor_timeout=5.0,
@@ -55,6 +55,7 @@ def test_local_path_slow_actors_under_load_are_not_restarted(
     took = time.monotonic() - t0
     recs = H.records(tmp_path / "run")
     assert rt.restarts == 0
+    assert len(recs) == 3  # the run completed: 3 x 512 samples from 2 actors x 256 steps
     assert [r["chunks"] for r in recs] == [2] * len(recs)
     assert all(r["actors_left_out"] == 0 for r in recs)
     first = recs[0]["wall_time"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -25,7 +26,9 @@ def test_missing_tool_skips_locally_and_fails_in_ci(monkeypatch: pytest.MonkeyPa
 def test_the_ci_fixture_fails_the_test(tmp_path: Path) -> None:
     """A real pytest run of a test marked with a missing tool, under CI=true: it fails."""
     repo = Path(__file__).resolve().parents[2]
-    probe = repo / "tests" / "unit" / "_probe_missing_tool_test.py"
+    # inside the repository (it imports tests.conftest), under a name no collection matches
+    # (given explicitly, pytest runs it anyway) and unique to this process
+    probe = repo / "tests" / "unit" / f"_probe_missing_tool_{os.getpid()}.py"
     probe.write_text(
         "import tests.conftest as c\n"
         "c.find_tool = lambda name: None\n"
@@ -36,7 +39,7 @@ def test_the_ci_fixture_fails_the_test(tmp_path: Path) -> None:
         res = subprocess.run(
             [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(probe)],
             cwd=repo, capture_output=True, text=True, timeout=120,
-            env={**__import__("os").environ, "CI": "true"},
+            env={**os.environ, "CI": "true"},
         )  # fmt: skip
     finally:
         probe.unlink()

@@ -158,12 +158,13 @@ def test_annealing_of_the_discrete_preset_hand_computed() -> None:
     )
     learner = Learner(cfg, "anneal")
     seen = []
-    for steps in (0, 1024, 3072):
+    # ... and at the last update (f = 1/4096) and past the end, where the 1e-8 floor holds
+    for steps in (0, 1024, 3072, 4095, 4096):
         learner.env_steps = steps
         learner._anneal()
         u = learner.updater
         seen.append((u.settings.lr, u.adam.lr, learner.surrogate.epsilon, u.settings.value_clip))
-    f = np.array([1.0, 0.75, 0.25])
+    f = np.array([1.0, 0.75, 0.25, 1 / 4096, 1e-8])
     np.testing.assert_allclose([s[0] for s in seen], 2.5e-4 * f)
     np.testing.assert_allclose([s[1] for s in seen], 2.5e-4 * f)
     np.testing.assert_allclose([s[2] for s in seen], 0.1 * f)
