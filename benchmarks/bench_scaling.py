@@ -64,9 +64,7 @@ def actor_main(port: int, index: int, envs: int, steps: int) -> None:
     )
     zs = transport.ZenohSettings(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
     env_ids = tuple(range(index * envs, (index + 1) * envs))
-    settings = ActorSettings.for_run(
-        cfg, RUN_ID, f"actor-{index}", env_ids, zs.to_dict(), RUN_KEY
-    )
+    settings = ActorSettings.for_run(cfg, RUN_ID, f"actor-{index}", env_ids, zs.to_dict(), RUN_KEY)
     loop = ActorLoop(settings, incarnation="bench")
     signal.signal(signal.SIGTERM, lambda *_: loop.stop())
     try:

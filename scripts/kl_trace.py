@@ -56,7 +56,8 @@ def _categorise(
         "triggered_fraction": float(trig.mean()),
         "not_improved_above_fraction": float((above & ~improved).mean()),
         "kl_max_triggered": float(kl[trig].max()) if trig.any() else 0.0,
-        "kl_max_not_improved": float(kl[above & ~improved].max()) if (above & ~improved).any()
+        "kl_max_not_improved": float(kl[above & ~improved].max())
+        if (above & ~improved).any()
         else 0.0,
     }
 

@@ -102,8 +102,7 @@ PREDICATES: list[tuple[str, Callable[[dict[str, UpdateStats]], bool]]] = [
     ),
     (
         "tr-ppo-direct leaves many more violating samples not improved than tr-ppo",
-        lambda s: s["tr-ppo-direct"].not_improved_fraction
-        > 2 * s["tr-ppo"].not_improved_fraction,
+        lambda s: s["tr-ppo-direct"].not_improved_fraction > 2 * s["tr-ppo"].not_improved_fraction,
     ),
     (
         "a2c (no clipping) drifts furthest: max ratio > 10, above PPO-0.6's",

@@ -115,5 +115,7 @@ def test_standalone_async_actor_stops_when_the_learner_is_gone(
     assert proc[0].returncode == 0, err[-2000:]
     assert "no new weights" in err
     assert 3.0 < gone < 4 + 20, gone
-    print(f"\n[figures] async standalone actor exited {gone:.1f} s after the learner stopped "
-          "(--idle-timeout 4)")
+    print(
+        f"\n[figures] async standalone actor exited {gone:.1f} s after the learner stopped "
+        "(--idle-timeout 4)"
+    )

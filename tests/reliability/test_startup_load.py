@@ -88,5 +88,7 @@ def test_cluster_path_under_load_uses_every_actor(
     assert all(r["actor_restarts"] == 0 for r in recs)
     assert [r["chunks"] for r in recs] == [2] * 8
     assert all(r["actors_left_out"] == 0 for r in recs)
-    print(f"\n[figures] cluster path, {cpu_load} busy processes: job {took:.1f} s, first update "
-          f"after {recs[0]['wall_time']:.1f} s, restarts 0, 8/8 updates with both actors")
+    print(
+        f"\n[figures] cluster path, {cpu_load} busy processes: job {took:.1f} s, first update "
+        f"after {recs[0]['wall_time']:.1f} s, restarts 0, 8/8 updates with both actors"
+    )

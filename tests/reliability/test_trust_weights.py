@@ -82,8 +82,7 @@ def test_actors_refuse_forged_replayed_and_malformed_weights(
     for info in infos:
         assert UPDATES - 2 <= info["version"] <= UPDATES - 1
     refused = {
-        k: sum(i["weights_refused"].get(k, 0) for i in infos)
-        for k in ("mac", "replay", "install")
+        k: sum(i["weights_refused"].get(k, 0) for i in infos) for k in ("mac", "replay", "install")
     }
     kept_out = sum(i["weights_kept_out"] for i in infos)
     if mode == "forge":

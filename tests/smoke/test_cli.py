@@ -204,9 +204,7 @@ def test_eval_help(tmp_path: Path):
         ("zz" * 32, "a run key is at least 32 bytes"),
     ],
 )
-def test_standalone_actor_needs_a_usable_run_key(
-    tmp_path: Path, key_text: str | None, needle: str
-):
+def test_standalone_actor_needs_a_usable_run_key(tmp_path: Path, key_text: str | None, needle: str):
     args = ["actor", "--connect", "tcp/127.0.0.1:1", "--run-id", "r", "--env", "Hopper-v5"]
     if key_text is not None:
         (tmp_path / "k").write_text(key_text)

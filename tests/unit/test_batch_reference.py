@@ -147,8 +147,7 @@ def test_make_batch_equals_the_scalar_reference() -> None:
     # a lagged chunk (version 0) of actor 1 and a current one of actor 0, given out of order
     chunks = [_chunk(rng, 1, 3, 0), _chunk(rng, 0, 3, 1)]
     norms = {
-        v: (np.asarray(st["mean"]), np.asarray(st["var"]))
-        for v, st in learner.norm_history.items()
+        v: (np.asarray(st["mean"]), np.asarray(st["var"])) for v, st in learner.norm_history.items()
     }
     batch, _ = learner.make_batch(chunks)
     ref = reference(chunks, norms)

@@ -84,9 +84,7 @@ def _rows() -> list[tuple[str, str, str, Any]]:
             if header[:2] == ["field", "value"] and tick[0]:
                 out.append((title, "", tick[0].group(1), yaml.safe_load(cells[1])))
             elif header[:3] == ["surrogate", "parameter", "value"] and tick[0] and tick[1]:
-                out.append(
-                    (title, tick[0].group(1), tick[1].group(1), yaml.safe_load(cells[2]))
-                )
+                out.append((title, tick[0].group(1), tick[1].group(1), yaml.safe_load(cells[2])))
     return out
 
 
@@ -177,9 +175,7 @@ def test_annealing_of_the_discrete_preset_hand_computed() -> None:
     m._anneal()
     assert (m.updater.settings.lr, m.surrogate.epsilon) == (3e-4, 0.2)
     # truly-ppo's delta anneals too (alpha does not)
-    t = Learner(
-        build_config({"env_id": "CartPole-v1", "runtime": "inprocess"}, discrete=True), "t"
-    )
+    t = Learner(build_config({"env_id": "CartPole-v1", "runtime": "inprocess"}, discrete=True), "t")
     t.env_steps = 2048  # of 1M
     t._anneal()
     f1 = 1 - 2048 / 1_000_000
