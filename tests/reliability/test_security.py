@@ -378,38 +378,25 @@ def test_training_over_mtls_with_a_certificate_per_actor(ray_runtime: None, tmp_
             assert s.tls_key == str(certs / f"actor-{i}.key")
         learner = train(cfg, tmp_path / "run", "mtls-per-actor", rt, progress=False)
         assert learner.updates == 3
+
+        def refused(**tls: Any) -> None:
+            with pytest.raises(tp.TransportError):
+                tp.open_session(
+                    tp.ZenohSettings(mode="client", connect=(r.endpoint,),
+                                     tls_root_ca=str(certs / "ca.pem"), username="actor",
+                                     password="actor-secret", connect_timeout_s=2.0, **tls)
+                )  # fmt: skip
+
         # without a client certificate the router refuses the session
-        with pytest.raises(tp.TransportError):
-            tp.open_session(
-                tp.ZenohSettings(
-                    mode="client",
-                    connect=(r.endpoint,),
-                    tls_root_ca=str(certs / "ca.pem"),
-                    username="actor",
-                    password="actor-secret",
-                    connect_timeout_s=2.0,
-                )
-            )
+        refused()
         # and a certificate of another CA too
         other = tmp_path / "other"
         subprocess.run(
             ["bash", str(DEPLOY / "make-certs.sh"), str(other), "localhost", "1", "2"],
             check=True, capture_output=True, timeout=120,
         )  # fmt: skip
-        with pytest.raises(tp.TransportError):
-            tp.open_session(
-                tp.ZenohSettings(
-                    mode="client",
-                    connect=(r.endpoint,),
-                    tls_root_ca=str(certs / "ca.pem"),
-                    tls_cert=str(other / "actor-0.pem"),
-                    tls_key=str(other / "actor-0.key"),
-                    tls_enable_mtls=True,
-                    username="actor",
-                    password="actor-secret",
-                    connect_timeout_s=2.0,
-                )
-            )
+        refused(tls_cert=str(other / "actor-0.pem"), tls_key=str(other / "actor-0.key"),
+                tls_enable_mtls=True)  # fmt: skip
     finally:
         r.close()
 
