@@ -89,17 +89,21 @@ def test_standalone_async_actor_stops_when_the_learner_is_gone(
     rt = H.distributed(cfg, run_id, external_actors=1,
                        run_key_file=tmp_path / "run" / runkey.KEY_FILE)  # fmt: skip
     proc: list[subprocess.Popen[str]] = []
+    log = tmp_path / "actor.log"
+    last_update: list[float] = []
 
     class _Done(Exception):
         pass
 
     def on_update(learner: Any, rec: dict[str, Any]) -> None:
+        # the weights of this update were published just before this hook ran
+        last_update[:] = [time.monotonic()]
         if rec["update"] == 2:
             cmd = [sys.executable, "-m", "trulyppo.cli", "actor", "--connect",
                    rt.opts.zenoh_listen[0], "--run-id", run_id, "--env", "Hopper-v5",
                    "--steps-per-env", "64", "--idle-timeout", "4", "--run-key-file",
                    str(tmp_path / "run" / runkey.KEY_FILE)]  # fmt: skip
-            proc.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            proc.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log.open("w"),
                                          text=True))  # fmt: skip
         if rec["external_chunks"] > 0 and rec["update"] > 5:
             raise _Done  # the learner goes away while the actor is collecting
@@ -108,14 +112,22 @@ def test_standalone_async_actor_stops_when_the_learner_is_gone(
 
     with pytest.raises(_Done):
         train(cfg, tmp_path / "run", run_id, rt, progress=False, on_update=on_update)
-    ended = time.monotonic()
     assert proc[0].poll() is None, "the actor stopped while the learner was still training"
-    _out, err = proc[0].communicate(timeout=60)
-    gone = time.monotonic() - ended
-    assert proc[0].returncode == 0, err[-2000:]
+    deadline = time.monotonic() + 60
+    while proc[0].poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    # the actor's idle clock starts when it received the last version, not when the learner's
+    # teardown ended (seconds later on a loaded machine): measure from the last publication
+    gone = time.monotonic() - last_update[0]
+    if proc[0].poll() is None:
+        proc[0].kill()
+    err = log.read_text()
+    assert proc[0].wait(timeout=10) == 0, err[-2000:]
     assert "no new weights" in err
-    assert 3.0 < gone < 4 + 20, gone
+    # not before --idle-timeout 4 (less up to 1 s between the publication and this hook), and
+    # at most 20 s after it on 2 busy cores (the actor checks once per 64-step chunk)
+    assert 4.0 - 1.0 < gone < 4.0 + 20.0, gone
     print(
-        f"\n[figures] async standalone actor exited {gone:.1f} s after the learner stopped "
-        "(--idle-timeout 4)"
+        f"\n[figures] async standalone actor exited {gone:.1f} s after the learner's last "
+        "publication (--idle-timeout 4)"
     )
