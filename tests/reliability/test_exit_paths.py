@@ -39,6 +39,8 @@ def cluster_beside() -> Iterator[str]:
     """A `ray start --head` in Ray's default temp dir (so its ray_current_cluster file is where a
     plain ray.init() would look), as a user would have it running."""
     port = free_port()
+    marker = Path("/tmp/ray/ray_current_cluster")
+    saved = marker.read_text() if marker.exists() else None
     cmd = [RAY, "start", "--head", "--block", f"--port={port}", "--include-dashboard=false",
            "--num-cpus=1", "--disable-usage-stats"]  # fmt: skip
     proc = subprocess.Popen(
@@ -48,7 +50,6 @@ def cluster_beside() -> Iterator[str]:
         env={**os.environ, "RAY_AUTH_MODE": "token"},
         start_new_session=True,
     )
-    marker = Path("/tmp/ray/ray_current_cluster")
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and f":{port}" not in (
         marker.read_text() if marker.exists() else ""
@@ -62,6 +63,13 @@ def cluster_beside() -> Iterator[str]:
         proc.wait(timeout=5)
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    # a killed head leaves its address file behind, pointing at nothing: that would break a
+    # plain ray.init() of anything else on this machine afterwards (the issue's second case)
+    if saved is None:
+        marker.unlink(missing_ok=True)
+    else:
+        marker.write_text(saved)
 
 
 def test_a_local_run_works_beside_a_running_cluster(cluster_beside: str, tmp_path: Path) -> None:
