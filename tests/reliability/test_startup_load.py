@@ -35,6 +35,9 @@ def cpu_load() -> Iterator[int]:
         p.wait()
 
 
+# ~100 s (the loaded cores slow every actor's start, by design): the slow tier; the CI tier keeps
+# the cluster path under the same load below, the issue's own scenario
+@pytest.mark.slow
 def test_local_path_slow_actors_under_load_are_not_restarted(
     ray_runtime: None, tmp_path: Path, cpu_load: int
 ) -> None:
