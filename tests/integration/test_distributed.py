@@ -273,6 +273,9 @@ def test_standalone_actor_without_learner_fails_cleanly(tmp_path: Path) -> None:
     assert "Traceback" not in res.stderr, res.stderr
 
 
+# the CI tier submits the learner as a Ray job in test_startup_load (under CPU load, with
+# stricter checks) and in the compose-stack test; this plain one is the slow tier's
+@pytest.mark.slow
 def test_ray_job_submit(ray_head: dict[str, Any], tmp_path: Path) -> None:
     """``ray job submit`` of the learner against a ``ray start --head`` cluster succeeds."""
     ray_bin = str(Path(sys.executable).parent / "ray")

@@ -102,7 +102,9 @@ def test_a_local_run_works_after_a_stale_cluster_file(tmp_path: Path) -> None:
 
 # the resume after a stop is the same path for both signals: SIGTERM's run checks it
 @pytest.mark.parametrize(
-    ("sig", "code", "resume"), [(signal.SIGTERM, 143, True), (signal.SIGINT, 130, False)]
+    ("sig", "code", "resume"),
+    # SIGINT goes through the same handler as SIGTERM: the slow tier checks it (~25 s)
+    [(signal.SIGTERM, 143, True), pytest.param(signal.SIGINT, 130, False, marks=pytest.mark.slow)],
 )
 def test_a_signal_stops_cleanly_and_the_run_resumes(
     tmp_path: Path, sig: signal.Signals, code: int, resume: bool
