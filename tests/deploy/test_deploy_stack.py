@@ -391,8 +391,8 @@ def test_compose_stack_trains_hopper_as_a_ray_job(stack: Stack) -> None:
     scrapes: list[dict[str, Any]] = []
     prom_up = False
     job_proc = stack.start("learner-job", job, stack.env("learner-job"))
-    # the whole test took 50 s with two training runs sharing the 2 cores (~25 s for the job):
-    # 120 s for the job is ~5x that, and the module timeout (900 s) is far beyond it
+    # the whole test (three Ray nodes, Prometheus and the job) took 50 s with two training runs
+    # sharing the 2 cores: 120 s for the job alone is over 2x that, in a 900 s module timeout
     deadline = time.monotonic() + 120
     while job_proc.poll() is None and time.monotonic() < deadline:
         try:
