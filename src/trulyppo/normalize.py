@@ -89,8 +89,6 @@ class RewardScaler:
         self.returns: OrderedDict[int, float] = OrderedDict()
 
     def _store(self, env_ids: np.ndarray, ret: np.ndarray) -> None:
-        if not isinstance(self.returns, OrderedDict):  # assigned a plain mapping
-            self.returns = OrderedDict(self.returns)
         for i, e in enumerate(env_ids):
             self.returns[int(e)] = float(ret[i])
             self.returns.move_to_end(int(e))

@@ -134,7 +134,7 @@ def test_a_new_incarnation_never_continues_the_old_ones_returns() -> None:
     twin = Learner(cfg, "inc")
     twin.reward_scaler.rms = learner.reward_scaler.rms.__class__(())
     twin.reward_scaler.rms.load_state(learner.reward_scaler.rms.state())
-    twin.reward_scaler.returns = {}  # what "forget" must amount to
+    twin.reward_scaler.returns.clear()  # what "forget" must amount to
     a, _ = learner.make_batch([fresh])
     b, _ = twin.make_batch([fresh])
     np.testing.assert_array_equal(a.returns, b.returns)
