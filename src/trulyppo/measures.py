@@ -160,14 +160,13 @@ def permutation_p(a: Sequence[float], b: Sequence[float]) -> float:
         raise ValueError(f"{n}+{m} values: too many splits for an exact test")
     observed = abs(float(np.mean(a)) - float(np.mean(b)))
     total = float(x.sum())
-    hits = splits = 0
+    hits = 0
     for idx in itertools.combinations(range(n + m), n):
         sa = float(x[list(idx)].sum())
         diff = abs(sa / n - (total - sa) / m)
-        splits += 1
         # rounding must not decide a tie with the observed split itself
         hits += diff >= observed - 1e-9 * max(1.0, observed)
-    return hits / splits
+    return hits / math.comb(n + m, n)
 
 
 @dataclass(frozen=True)
