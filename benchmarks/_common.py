@@ -419,7 +419,7 @@ def trulyppo_train_cmd(
     return [
         sys.executable,
         "-m",
-        "trulyppo.cli",
+        "trulyppo_app.cli",
         "--log-level",
         "WARNING",
         "train",

@@ -12,15 +12,15 @@ gamma 0.99), one torch/BLAS thread per run, CPU. Only Box-action (MuJoCo preset)
 
 Each run writes ``DIR/runs/<env>/sb3-ppo/seed-<k>/``:
 
-- ``grid-run.yaml`` (and the same as ``config.yaml``, which ``trulyppo.plot`` reads for the env
-  and seed): label ``SB3 PPO``, variant/surrogate ``sb3-ppo``, env_id, seed, total_steps and
+- ``grid-run.yaml`` (and the same as ``config.yaml``, which ``trulyppo_learner.plot`` reads for
+  the env and seed): label ``SB3 PPO``, variant/surrogate ``sb3-ppo``, env_id, seed, total_steps and
   every SB3 setting used (``sb3:``);
 - ``episodes.jsonl``: every finished training episode, from SB3's ``Monitor`` (raw rewards):
   ``env_steps`` (``model.num_timesteps`` at the step it ended), ``return``, ``length``;
 - ``evals.jsonl``: after EVERY rollout+update (the paper's protocol), one deterministic episode
   in a separate single env (``deterministic=True``, actions clipped to the bounds as SB3's
   ``predict`` does), observations normalised with a frozen copy of the training
-  ``VecNormalize`` statistics, raw return, reset seed ``trulyppo.evaluate.eval_seed(seed,
+  ``VecNormalize`` statistics, raw return, reset seed ``trulyppo_learner.evaluate.eval_seed(seed,
   update, 1)`` (as trulyppo's own evaluations): ``update, env_steps, return, length``;
 - ``updates.jsonl``: per update ``update, env_steps, clip_fraction`` (SB3's
   ``train/clip_fraction``), ``kl_mean`` (``train/approx_kl``), ``entropy`` (minus
@@ -32,7 +32,7 @@ Each run writes ``DIR/runs/<env>/sb3-ppo/seed-<k>/``:
 Rerunning the same command skips runs that have ``DONE``; an unfinished run directory is
 deleted and the run starts over (SB3 runs are not resumed). ``--jobs`` runs at a time, each a
 single-threaded subprocess of this script; SIGINT/SIGTERM terminate them. Then
-``trulyppo compare --report-only --out DIR ...`` (or ``trulyppo.compare.write_report(DIR)``)
+``trulyppo compare --report-only --out DIR ...`` (or ``trulyppo_app.compare.write_report(DIR)``)
 reports them beside trulyppo's runs.
 
 How SB3's PPO differs from trulyppo's ``ppo`` with the same numbers:
@@ -201,7 +201,7 @@ def worker(run_dir: Path) -> int:
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
     from torch import nn
 
-    from trulyppo.evaluate import eval_seed
+    from trulyppo_learner.evaluate import eval_seed
 
     torch.set_num_threads(1)
     spec = yaml.safe_load((run_dir / RUN_SPEC_FILE).read_text())
@@ -502,7 +502,7 @@ def run_all(
                     flush=True,
                 )
     finally:
-        from trulyppo.compare import stop_processes
+        from trulyppo_app.compare import stop_processes
 
         stop_processes([(job.proc, job.log) for job in running], STOP_GRACE)
         for sig, handler in old.items():
@@ -538,14 +538,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.worker:
         return worker(Path(args.worker))
 
-    from trulyppo import compare
+    from trulyppo_app import compare
 
     assert (compare.RUNS_DIR, compare.RUN_SPEC_FILE, compare.DONE_FILE, compare.LOG_FILE) == (
         RUNS_DIR,
         RUN_SPEC_FILE,
         DONE_FILE,
         LOG_FILE,
-    ), "trulyppo.compare's layout changed"
+    ), "trulyppo_app.compare's layout changed"
     if args.out is None:
         p.error("--out DIR is required")
     envs = _parse_list(args.env)
@@ -570,7 +570,7 @@ def main(argv: list[str] | None = None) -> int:
     if not stopped and not failed:
         print(
             f"[sb3] report: trulyppo compare --report-only --out {args.out} ... "
-            f"(or trulyppo.compare.write_report(Path({str(args.out)!r})))",
+            f"(or trulyppo_app.compare.write_report(Path({str(args.out)!r})))",
             flush=True,
         )
     return 130 if stopped else (1 if failed else 0)

@@ -219,8 +219,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args(argv)
-    from trulyppo.compare import parse_assignment
     from trulyppo.surrogates import PARAM_KEYWORDS
+    from trulyppo_app.compare import parse_assignment
 
     over: dict[str, Any] = {
         "env_id": a.env,

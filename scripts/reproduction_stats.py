@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from trulyppo import measures as M
-from trulyppo.compare import RunResult, load_results
+from trulyppo_app.compare import RunResult, load_results
 
 
 def _col(r: RunResult, key: str) -> tuple[np.ndarray, np.ndarray]:

@@ -47,7 +47,9 @@ PY=${PYTHON:-python3}
 if [ ! -x .venv/bin/python ]; then
     "$PY" -m venv .venv
 fi
-# torch is pinned to the CPU build in pyproject.toml (an unpinned torch pulls a CUDA build)
+# torch==2.13.0 (pyproject.toml) fixes the version, not the build: this machine's pip resolves it to
+# a CPU wheel on local disk; elsewhere pass --index-url https://download.pytorch.org/whl/cpu first
+# (the image does, deploy/compose/Dockerfile) or PyPI's multi-GB CUDA build is pulled
 .venv/bin/pip install --quiet --disable-pip-version-check -e '.[test]'
 provide_prometheus .venv/bin
 echo "setup done: $(.venv/bin/python --version), $(.venv/bin/trulyppo --version)"

@@ -15,6 +15,7 @@ from typing import Any
 
 import yaml
 
+from trulyppo.errors import ConfigError
 from trulyppo.surrogates import DEFAULTS as SURROGATE_DEFAULTS
 from trulyppo.surrogates import SURROGATES, make_surrogate
 
@@ -23,10 +24,6 @@ RUNTIMES = ("ray", "inprocess")
 MODES = ("sync", "async")
 ENGINES = ("fast", "autograd")
 DTYPES = ("float32", "float64")
-
-
-class ConfigError(ValueError):
-    """A configuration value is invalid; the message says which and why."""
 
 
 def _f(default: Any, doc: str, **kw: Any) -> Any:

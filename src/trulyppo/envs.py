@@ -7,10 +7,11 @@ from functools import lru_cache
 
 import numpy as np
 
+from trulyppo.errors import UserError
 from trulyppo.policy import BOX, DISCRETE
 
 
-class EnvError(ValueError):
+class EnvError(UserError, ValueError):
     """The environment id is unknown or its spaces are not supported."""
 
 

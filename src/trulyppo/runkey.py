@@ -20,13 +20,14 @@ import secrets
 import stat
 from pathlib import Path
 
+from trulyppo.errors import UserError
 from trulyppo.wire import MIN_KEY_BYTES, check_run_key
 
 #: the run directory's copy of the key
 KEY_FILE = "run.key"
 
 
-class RunKeyError(ValueError):
+class RunKeyError(UserError, ValueError):
     """A key file is missing, unreadable or too short; the message says which."""
 
 

@@ -117,6 +117,7 @@ from typing import Any, Literal, Self, TextIO
 import zenoh
 
 from trulyppo import wire
+from trulyppo.errors import ConfigError, UserError
 
 __all__ = [
     "DEFAULT_ENDPOINT",
@@ -159,7 +160,7 @@ Mode = Literal["peer", "client", "router"]
 _MODES: tuple[str, ...] = ("peer", "client", "router")
 
 
-class TransportError(RuntimeError):
+class TransportError(UserError, RuntimeError):
     """A Zenoh session or operation failed (cannot listen, cannot connect, closed session)."""
 
 
@@ -172,7 +173,7 @@ _ID_RE = wire.ID_RE
 
 def _check_id(what: str, value: str) -> str:
     if not wire.is_valid_id(value):
-        raise ValueError(
+        raise ConfigError(
             f"invalid {what} {value!r}: expected {wire.ID_RULE} (it becomes one Zenoh key segment)"
         )
     return value
@@ -231,23 +232,23 @@ _UNIX_RE = re.compile(r"unixsock-stream/.+")
 
 def _check_endpoint(endpoint: str, *, listening: bool) -> None:
     if not isinstance(endpoint, str):
-        raise ValueError(f"endpoint must be a string, got {endpoint!r}")
+        raise ConfigError(f"endpoint must be a string, got {endpoint!r}")
     if _UNIX_RE.fullmatch(endpoint):
         return
     m = _ENDPOINT_RE.fullmatch(endpoint)
     if m is None:
-        raise ValueError(
+        raise ConfigError(
             f"invalid Zenoh endpoint {endpoint!r}: expected <proto>/<host>:<port> with proto "
             "one of tcp, tls, udp, quic, ws (e.g. tcp/127.0.0.1:7447)"
         )
     port = int(m.group("port"))
     if port > 65535 or (port == 0 and not listening):
-        raise ValueError(f"invalid port in Zenoh endpoint {endpoint!r}")
+        raise ConfigError(f"invalid port in Zenoh endpoint {endpoint!r}")
 
 
 def _check_file(what: str, path: str | None) -> None:
     if path is not None and not Path(path).is_file():
-        raise ValueError(f"{what} {path!r} does not exist or is not a file")
+        raise ConfigError(f"{what} {path!r} does not exist or is not a file")
 
 
 @dataclass(frozen=True)
@@ -292,38 +293,38 @@ class ZenohSettings:
         object.__setattr__(self, "listen", _as_tuple("listen", self.listen))
         object.__setattr__(self, "connect", _as_tuple("connect", self.connect))
         if self.mode is not None and self.mode not in _MODES:
-            raise ValueError(f"mode must be one of {', '.join(_MODES)}, got {self.mode!r}")
+            raise ConfigError(f"mode must be one of {', '.join(_MODES)}, got {self.mode!r}")
         for ep in self.listen:
             _check_endpoint(ep, listening=True)
         for ep in self.connect:
             _check_endpoint(ep, listening=False)
         if self.config_file is None:
             if self.mode == "client" and not self.connect:
-                raise ValueError("client mode needs at least one connect endpoint")
+                raise ConfigError("client mode needs at least one connect endpoint")
             if self.mode == "client" and self.listen:
-                raise ValueError("client mode cannot listen; use peer mode to listen")
+                raise ConfigError("client mode cannot listen; use peer mode to listen")
         _check_file("config_file", self.config_file)
         if (self.username is None) != (self.password is None):
-            raise ValueError("username and password must be given together")
+            raise ConfigError("username and password must be given together")
         if self.username is not None and (not self.username or ":" in self.username):
-            raise ValueError("username must be non-empty and must not contain ':'")
+            raise ConfigError("username must be non-empty and must not contain ':'")
         _check_file("auth_dictionary_file", self.auth_dictionary_file)
         _check_file("tls_root_ca", self.tls_root_ca)
         _check_file("tls_cert", self.tls_cert)
         _check_file("tls_key", self.tls_key)
         if (self.tls_cert is None) != (self.tls_key is None):
-            raise ValueError("tls_cert and tls_key must be given together")
+            raise ConfigError("tls_cert and tls_key must be given together")
         if self.config_file is None:
             if any(ep.startswith("tls/") for ep in self.listen) and self.tls_cert is None:
-                raise ValueError("listening on a tls/ endpoint needs tls_cert and tls_key")
+                raise ConfigError("listening on a tls/ endpoint needs tls_cert and tls_key")
             if self.tls_enable_mtls and (self.tls_cert is None or self.tls_root_ca is None):
-                raise ValueError("mTLS needs tls_cert, tls_key and tls_root_ca")
+                raise ConfigError("mTLS needs tls_cert, tls_key and tls_root_ca")
         if not isinstance(self.max_message_bytes, int) or self.max_message_bytes < 1024:
-            raise ValueError(f"max_message_bytes must be an int >= 1024: {self.max_message_bytes}")
+            raise ConfigError(f"max_message_bytes must be an int >= 1024: {self.max_message_bytes}")
         if not self.connect_timeout_s > 0:
-            raise ValueError("connect_timeout_s must be > 0")
+            raise ConfigError("connect_timeout_s must be > 0")
         if not 0 < self.retry_initial_s <= self.retry_max_s:
-            raise ValueError("need 0 < retry_initial_s <= retry_max_s")
+            raise ConfigError("need 0 < retry_initial_s <= retry_max_s")
 
     # --- convenience constructors ------------------------------------------------------------
     @classmethod
@@ -350,7 +351,7 @@ class ZenohSettings:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
-            raise ValueError(f"unknown Zenoh settings {unknown}; known: {sorted(known)}")
+            raise ConfigError(f"unknown Zenoh settings {unknown}; known: {sorted(known)}")
         return cls(**d)
 
     # --- config ------------------------------------------------------------------------------
@@ -444,7 +445,7 @@ class ZenohSettings:
             for path, value in self._overrides():
                 config.insert_json5(path, json.dumps(value))
         except zenoh.ZError as err:
-            raise ValueError(f"invalid Zenoh configuration: {err}") from err
+            raise ConfigError(f"invalid Zenoh configuration: {err}") from err
         return config
 
     def describe(self) -> str:
@@ -478,10 +479,10 @@ def read_password_file(path: str) -> str:
         text = p.read_text()
         mode = p.stat().st_mode
     except OSError as err:
-        raise ValueError(f"cannot read the Zenoh password file {path!r}: {err.strerror}") from None
+        raise ConfigError(f"cannot read the Zenoh password file {path!r}: {err.strerror}") from None
     password = text.splitlines()[0].strip() if text.strip() else ""
     if not password:
-        raise ValueError(f"the Zenoh password file {path!r} is empty")
+        raise ConfigError(f"the Zenoh password file {path!r} is empty")
     if mode & 0o077:
         print(
             f"warning: the Zenoh password file {path} is readable by other users "
@@ -506,7 +507,7 @@ def credentials(
     user = user or env.get(user_env) or None
     password = read_password_file(password_file) if password_file else env.get(password_env) or None
     if (user is None) != (password is None):
-        raise ValueError(
+        raise ConfigError(
             f"Zenoh user/password authentication needs both a user and a password ({flags}, "
             f"or {user_env} / {password_env})"
         )
@@ -520,7 +521,7 @@ def _as_tuple(what: str, value: Any) -> tuple[str, ...]:
         return (value,)
     if isinstance(value, Sequence):
         return tuple(value)
-    raise ValueError(f"{what} must be a sequence of endpoint strings, got {value!r}")
+    raise ConfigError(f"{what} must be a sequence of endpoint strings, got {value!r}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -690,7 +691,7 @@ class TopicPublisher(_Declared):
         n = len(payload)
         if n > self.max_message_bytes:
             # receivers would silently drop it (their defragmentation limit)
-            raise ValueError(
+            raise ConfigError(
                 f"message of {n} bytes on {self.key} exceeds max_message_bytes "
                 f"{self.max_message_bytes}"
             )
@@ -1021,7 +1022,7 @@ class WeightsBroadcaster(_Closing):
     def publish(self, payload: bytes) -> None:
         """Make ``payload`` the latest (for queries) and broadcast it."""
         if len(payload) > self.publisher.max_message_bytes:
-            raise ValueError(
+            raise ConfigError(
                 f"weights of {len(payload)} bytes exceed max_message_bytes "
                 f"{self.publisher.max_message_bytes}"
             )

@@ -1,7 +1,7 @@
 """docker-compose.yml, .env.example, the Dockerfile and .dockerignore, checked without Docker.
 
 Every command a service runs is parsed by the real parser of the program it starts
-(``trulyppo.cli.build_parser``, Ray's click CLI, zenohd's flags applied to a real
+(``trulyppo_app.cli.build_parser``, Ray's click CLI, zenohd's flags applied to a real
 ``zenoh.Config``), with ``${VAR:-default}`` resolved from .env.example.
 """
 
@@ -101,7 +101,7 @@ def parse_ray(argv: list[str]) -> tuple[str, dict[str, Any]]:
 
 
 def parse_trulyppo(argv: list[str]) -> Any:
-    from trulyppo.cli import build_parser
+    from trulyppo_app.cli import build_parser
 
     assert argv[0] == "trulyppo", argv
     return build_parser().parse_args(argv[1:])
@@ -303,7 +303,7 @@ def test_the_learner_is_submitted_to_the_learner_node_as_a_ray_job(
 def test_the_submitted_run_has_the_papers_defaults_and_follows_env_vars(
     services: dict[str, Any], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from trulyppo.cli import config_from_args
+    from trulyppo_app.cli import config_from_args
 
     for var in [v for v in os.environ if v.startswith("TRULYPPO_")]:
         monkeypatch.delenv(var)
@@ -507,7 +507,7 @@ def test_the_provisioned_dashboards_query_only_exported_names() -> None:
     """Every dashboard Grafana is given (the mounted directory) uses names a live learner
     exports (the helpers of tests/unit/test_dashboard.py, on the files compose mounts)."""
     from tests.unit import test_dashboard as td
-    from trulyppo.metrics import LearnerMetrics, free_port
+    from trulyppo_learner.metrics import LearnerMetrics, free_port
 
     graf = load_compose()["services"]["grafana"]
     dash_dir = host_path_of(graf, "/var/lib/grafana/dashboards")
@@ -635,7 +635,7 @@ def test_the_images_install_command_builds_the_package_from_the_copied_files(
         "trulyppo/py.typed",
     ):
         assert mod in names, f"{mod} missing from the wheel built in the image"
-    assert "trulyppo = trulyppo.cli:main" in eps
+    assert "trulyppo = trulyppo_app.cli:main" in eps
     assert not any("test" in n.split("/")[0] for n in names)
 
 

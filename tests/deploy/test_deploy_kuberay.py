@@ -143,7 +143,7 @@ def test_rayjob_submits_the_same_learner_as_compose() -> None:
     entry = shlex.split(job["entrypoint"])
     for tok in entry:
         assert shlex.quote(tok) == tok, tok
-    from trulyppo.cli import build_parser
+    from trulyppo_app.cli import build_parser
 
     args = build_parser().parse_args(entry[1:])
     assert args.command == "train"

@@ -17,8 +17,9 @@ from tests.conftest import free_port
 from trulyppo import runkey, transport, wire
 from trulyppo.config import build_config
 from trulyppo_actor.actor import RolloutActor
-from trulyppo_learner.distributed import DistributedRuntime, RuntimeOptions
+from trulyppo_learner.distributed import DistributedRuntime
 from trulyppo_learner.run import InProcessRuntime, train
+from trulyppo_learner.runtime_options import RuntimeOptions
 
 pytestmark = pytest.mark.integration
 
@@ -213,7 +214,7 @@ def test_standalone_actor_joins_and_is_used(ray_runtime: None, tmp_path: Path) -
         [
             sys.executable,
             "-m",
-            "trulyppo.cli",
+            "trulyppo_app.cli",
             "actor",
             "--connect",
             f"tcp/127.0.0.1:{port}",
@@ -250,7 +251,7 @@ def test_standalone_actor_without_learner_fails_cleanly(tmp_path: Path) -> None:
         [
             sys.executable,
             "-m",
-            "trulyppo.cli",
+            "trulyppo_app.cli",
             "actor",
             "--connect",
             f"tcp/127.0.0.1:{port}",

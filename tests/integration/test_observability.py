@@ -50,9 +50,9 @@ from tests.unit.test_dashboard import (
 from tests.unit.test_plot import panel_cells
 
 import trulyppo
-from trulyppo import metrics as M
 from trulyppo import wire
-from trulyppo.plot import PANEL_TITLES
+from trulyppo_learner import metrics as M
+from trulyppo_learner.plot import PANEL_TITLES
 
 pytestmark = pytest.mark.integration
 
@@ -73,8 +73,8 @@ TOTAL_STEPS = BATCH * 4000
 START_TIMEOUT = 150.0
 UPDATE_TIMEOUT = 60.0
 
-# The contract of issue 4, spelled out here (not taken from trulyppo.metrics) so a rename in the
-# code fails this test. Counters by their exposed ``_total`` names.
+# The contract of issue 4, spelled out here (not taken from trulyppo_learner.metrics) so a rename
+# in the code fails this test. Counters by their exposed ``_total`` names.
 CONTRACT_GAUGES = (
     "trulyppo_ratio_max",
     "trulyppo_ratio_min",
@@ -261,7 +261,7 @@ class LiveRun:
 
 
 def train_cmd(*args: str) -> list[str]:
-    return [sys.executable, "-m", "trulyppo.cli", "--log-level", "INFO", "train", *args]
+    return [sys.executable, "-m", "trulyppo_app.cli", "--log-level", "INFO", "train", *args]
 
 
 @pytest.fixture(scope="module")
@@ -388,7 +388,7 @@ def test_trulyppo_plot_of_two_real_runs(tmp_path: Path) -> None:
 
     out_png = tmp_path / "figs" / "hopper.png"
     res = subprocess.run(
-        [sys.executable, "-m", "trulyppo.cli", "plot", *map(str, runs), "--out", str(out_png)],
+        [sys.executable, "-m", "trulyppo_app.cli", "plot", *map(str, runs), "--out", str(out_png)],
         capture_output=True,
         text=True,
         timeout=120,

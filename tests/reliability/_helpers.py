@@ -16,9 +16,10 @@ from typing import Any
 
 from trulyppo.chunk import Chunk
 from trulyppo.config import build_config
-from trulyppo.metrics import LearnerMetrics
 from trulyppo_actor.actor import RolloutActor
-from trulyppo_learner.distributed import DistributedRuntime, RuntimeOptions
+from trulyppo_learner.distributed import DistributedRuntime
+from trulyppo_learner.metrics import LearnerMetrics
+from trulyppo_learner.runtime_options import RuntimeOptions
 
 #: the update statistics every record must carry as finite numbers
 FINITE_KEYS = (

@@ -22,9 +22,9 @@ import pytest
 
 from tests.reliability import _helpers as H
 from tests.reliability.flaky_env import ENV_ID as FLAKY_ENV
-from trulyppo import metrics as M
-from trulyppo.metrics import LearnerMetrics
+from trulyppo_learner import metrics as M
 from trulyppo_learner.distributed import UP
+from trulyppo_learner.metrics import LearnerMetrics
 from trulyppo_learner.run import train
 
 pytestmark = pytest.mark.integration

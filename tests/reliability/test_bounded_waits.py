@@ -17,8 +17,9 @@ import pytest
 from tests.reliability import _helpers as H
 from tests.reliability.broken_actor import BrokenSlotActor
 from trulyppo import runkey
-from trulyppo_learner.distributed import DistributedRuntime, RuntimeOptions
+from trulyppo_learner.distributed import DistributedRuntime
 from trulyppo_learner.run import train
+from trulyppo_learner.runtime_options import RuntimeOptions
 
 pytestmark = pytest.mark.integration
 
@@ -99,7 +100,7 @@ def test_standalone_async_actor_stops_when_the_learner_is_gone(
         # the weights of this update were published just before this hook ran
         last_update[:] = [time.monotonic()]
         if rec["update"] == 2:
-            cmd = [sys.executable, "-m", "trulyppo.cli", "actor", "--connect",
+            cmd = [sys.executable, "-m", "trulyppo_app.cli", "actor", "--connect",
                    rt.opts.zenoh_listen[0], "--run-id", run_id, "--env", "Hopper-v5",
                    "--steps-per-env", "64", "--idle-timeout", "4", "--run-key-file",
                    str(tmp_path / "run" / runkey.KEY_FILE)]  # fmt: skip

@@ -20,12 +20,12 @@ import numpy as np
 import pytest
 
 from tests.reliability import _helpers as H
-from trulyppo import metrics as M
 from trulyppo import runkey, wire
 from trulyppo import transport as tp
-from trulyppo.metrics import LearnerMetrics
 from trulyppo.policy import ActorCritic, PolicySpec
 from trulyppo.rollout import Collector
+from trulyppo_learner import metrics as M
+from trulyppo_learner.metrics import LearnerMetrics
 from trulyppo_learner.run import train
 
 pytestmark = pytest.mark.integration

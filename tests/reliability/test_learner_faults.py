@@ -26,8 +26,8 @@ import pytest
 
 from tests.conftest import free_port
 from tests.reliability import _helpers as H
-from trulyppo import checkpoint
 from trulyppo.config import TrainConfig
+from trulyppo_learner import checkpoint
 from trulyppo_learner.core import Learner
 from trulyppo_learner.run import InProcessRuntime, train
 
@@ -64,7 +64,7 @@ SMALL = [
 
 
 def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "trulyppo.cli", "--log-level", "INFO", *args]
+    return [sys.executable, "-m", "trulyppo_app.cli", "--log-level", "INFO", *args]
 
 
 def _env() -> dict[str, str]:

@@ -20,9 +20,9 @@ import zenoh
 from tests.conftest import free_port, needs_tool
 from tests.reliability import _helpers as H
 from trulyppo import transport as tp
-from trulyppo.cli import build_parser
-from trulyppo_learner.distributed import runtime_options_from_args
+from trulyppo_app.cli import build_parser
 from trulyppo_learner.run import train
+from trulyppo_learner.runtime_options import runtime_options_from_args
 
 pytestmark = pytest.mark.integration
 
@@ -65,7 +65,7 @@ def test_wrong_credentials_are_refused_and_the_run_goes_on(
     intruders: list[subprocess.CompletedProcess[str]] = []
 
     def intrude(extra: list[str]) -> None:
-        cmd = [sys.executable, "-m", "trulyppo.cli", "actor", "--connect", router.endpoint]
+        cmd = [sys.executable, "-m", "trulyppo_app.cli", "actor", "--connect", router.endpoint]
         cmd += ["--run-id", run_id, "--env", "Hopper-v5", "--join-timeout", "3", *extra]
         cmd += ["--run-key-file", str(tmp_path / "run" / "run.key")]  # even with the key
         intruders.append(

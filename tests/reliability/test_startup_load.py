@@ -17,8 +17,9 @@ import pytest
 from tests.conftest import free_port
 from tests.reliability import _helpers as H
 from tests.reliability.slow_actor import START_SECONDS, SlowStartActor
-from trulyppo_learner.distributed import DistributedRuntime, RuntimeOptions
+from trulyppo_learner.distributed import DistributedRuntime
 from trulyppo_learner.run import train
+from trulyppo_learner.runtime_options import RuntimeOptions
 
 pytestmark = pytest.mark.integration
 

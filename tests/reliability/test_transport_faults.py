@@ -12,8 +12,8 @@ from typing import Any
 import pytest
 
 from tests.reliability import _helpers as H
-from trulyppo import metrics as M
-from trulyppo.metrics import LearnerMetrics
+from trulyppo_learner import metrics as M
+from trulyppo_learner.metrics import LearnerMetrics
 from trulyppo_learner.run import train
 
 pytestmark = pytest.mark.integration

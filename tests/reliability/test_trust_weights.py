@@ -178,7 +178,7 @@ def test_poisoning_external_chunks_stay_within_their_bounds(
     learner's own actors make them; external steps are counted apart."""
     run_id = f"trust-poison-{admitted}"
     cfg = H.small_cfg(total_steps=10 * 512, seed=13)
-    from trulyppo.metrics import LearnerMetrics
+    from trulyppo_learner.metrics import LearnerMetrics
 
     m = LearnerMetrics(run_id, cfg.surrogate, cfg.env_id)
     rt = H.distributed(cfg, run_id, m, external_actors=admitted,

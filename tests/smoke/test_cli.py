@@ -18,10 +18,10 @@ NO_METRICS = ("--metrics-port", "0")
 
 
 def run_cli(*args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess[str]:
-    """``python -m trulyppo.cli ARGS`` (what the ``trulyppo`` console script runs)."""
+    """``python -m trulyppo_app.cli ARGS`` (what the ``trulyppo`` console script runs)."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
     return subprocess.run(
-        [sys.executable, "-m", "trulyppo.cli", *args],
+        [sys.executable, "-m", "trulyppo_app.cli", *args],
         cwd=cwd,
         env=env,
         capture_output=True,

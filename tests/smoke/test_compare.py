@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from trulyppo import compare as C
+from trulyppo_app import compare as C
 
-CLI = [sys.executable, "-m", "trulyppo.cli"]
+CLI = [sys.executable, "-m", "trulyppo_app.cli"]
 
 
 def _compare(out: Path, *extra: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:

@@ -13,14 +13,14 @@ from prometheus_client.parser import text_string_to_metric_families
 from tests.conftest import free_port
 from tests.smoke.test_train_inprocess import SMALL, read_jsonl, train_cli, without_timing
 
-from trulyppo import checkpoint
 from trulyppo.config import build_config
 from trulyppo.envs import make_env
-from trulyppo.evaluate import eval_seed
-from trulyppo.metrics import EVAL_EPISODES_TOTAL, EVAL_RETURN, LearnerMetrics
 from trulyppo.normalize import normalize_obs
 from trulyppo.policy import NumpyPolicy
+from trulyppo_learner import checkpoint
 from trulyppo_learner.core import policy_spec
+from trulyppo_learner.evaluate import eval_seed
+from trulyppo_learner.metrics import EVAL_EPISODES_TOTAL, EVAL_RETURN, LearnerMetrics
 from trulyppo_learner.run import InProcessRuntime, train
 
 STEPS = 4 * 2 * 256  # 4 updates of the SMALL batch (2 envs x 256 steps)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from trulyppo import checkpoint
+from trulyppo_learner import checkpoint
 
 SMALL = ["--steps-per-env", "128", "--minibatches", "4", "--epochs", "1"]
 BASE = ["train", "--env", "Pendulum-v1", "--runtime", "inprocess", "--no-progress",
@@ -21,7 +21,7 @@ BASE = ["train", "--env", "Pendulum-v1", "--runtime", "inprocess", "--no-progres
 
 def cli(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "trulyppo.cli", *args],
+        [sys.executable, "-m", "trulyppo_app.cli", *args],
         cwd=cwd,
         capture_output=True,
         text=True,

@@ -20,12 +20,12 @@ import numpy as np
 import pytest
 import yaml
 
-from trulyppo import checkpoint
-from trulyppo.cli import main as cli_main
 from trulyppo.config import DISCRETE_PRESET, DISCRETE_SURROGATE_OVERRIDES, TrainConfig
-from trulyppo.evaluate import load_policy
 from trulyppo.normalize import normalize_obs
 from trulyppo.surrogates import SURROGATES
+from trulyppo_app.cli import main as cli_main
+from trulyppo_learner import checkpoint
+from trulyppo_learner.evaluate import load_policy
 
 REQUIRED_FIELDS = (
     "update",
@@ -59,7 +59,7 @@ RETURN_RE = re.compile(r"return (-?\d+\.\d+) \+- (\d+\.\d+) over (\d+) episodes"
 def run_cli(*args: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
     proc = subprocess.run(
-        [sys.executable, "-m", "trulyppo.cli", *args],
+        [sys.executable, "-m", "trulyppo_app.cli", *args],
         cwd=cwd,
         env=env,
         capture_output=True,
@@ -374,7 +374,7 @@ def test_box_env_picks_mujoco_preset(tmp_path: Path, capsys: pytest.CaptureFixtu
 def test_inprocess_run_reports_collectors_as_live_actors(tmp_path: Path) -> None:
     """An in-process run feeds the same liveness series as a distributed one (no false alerts)."""
     from trulyppo.config import build_config
-    from trulyppo.metrics import LearnerMetrics
+    from trulyppo_learner.metrics import LearnerMetrics
     from trulyppo_learner.run import InProcessRuntime, train
 
     cfg = build_config(

@@ -1,4 +1,4 @@
-"""trulyppo.checkpoint (atomic, checksummed, no arbitrary unpickling) and the Learner's state."""
+"""trulyppo_learner.checkpoint (atomic, checksummed, no arbitrary unpickling), Learner state."""
 
 from __future__ import annotations
 
@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 import torch
 
-from trulyppo import checkpoint as ck
-from trulyppo.checkpoint import CheckpointError
+from trulyppo_learner import checkpoint as ck
+from trulyppo_learner.checkpoint import CheckpointError
 
-LOGGER = "trulyppo.checkpoint"
+LOGGER = "trulyppo_learner.checkpoint"
 
 
 @pytest.fixture(autouse=True)

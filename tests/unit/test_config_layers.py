@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from trulyppo.cli import build_parser, config_from_args
+from trulyppo_app.cli import build_parser, config_from_args
 
 
 def _cfg(argv: list[str]) -> object:
@@ -50,7 +50,7 @@ def _run(args: list[str], env: dict[str, str], cwd: Path) -> subprocess.Complete
     import os
 
     return subprocess.run(
-        [sys.executable, "-m", "trulyppo.cli", "train", *args],
+        [sys.executable, "-m", "trulyppo_app.cli", "train", *args],
         capture_output=True,
         text=True,
         timeout=120,

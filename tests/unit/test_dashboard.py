@@ -25,8 +25,8 @@ import yaml
 from prometheus_client.parser import text_string_to_metric_families
 from tests.conftest import find_tool, needs_tool
 
-from trulyppo import metrics as M
-from trulyppo.metrics import LearnerMetrics, free_port
+from trulyppo_learner import metrics as M
+from trulyppo_learner.metrics import LearnerMetrics, free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = ROOT / "deploy"

@@ -14,8 +14,8 @@ from prometheus_client.parser import text_string_to_metric_families
 from prometheus_client.samples import Sample
 
 from trulyppo import __version__
-from trulyppo import metrics as M
-from trulyppo.metrics import LearnerMetrics, free_port
+from trulyppo_learner import metrics as M
+from trulyppo_learner.metrics import LearnerMetrics, free_port
 
 BASE = {"run_id": "run-test", "surrogate": "truly-ppo", "env_id": "Hopper-v5"}
 

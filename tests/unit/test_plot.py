@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import yaml
 
-from trulyppo.plot import PANEL_TITLES, load_run, plot_runs
+from trulyppo_learner.plot import PANEL_TITLES, load_run, plot_runs
 
 BATCH = 2048
 
@@ -175,7 +175,7 @@ def test_a_run_being_written_and_without_episodes_still_plots(tmp_path: Path) ->
 
 def test_seed_band_is_mean_plus_minus_half_std(tmp_path: Path) -> None:
     """The aggregation the paper uses, checked numerically on two seeds with constant offsets."""
-    from trulyppo.plot import _aggregate
+    from trulyppo_learner.plot import _aggregate
 
     x = np.linspace(0, 1000, 11)
     agg = _aggregate([(x, np.full(11, 100.0)), (x[2:], np.full(9, 300.0))])

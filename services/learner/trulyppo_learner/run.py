@@ -33,13 +33,15 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import IO, Any, Protocol
 
-from trulyppo import checkpoint, runkey
+from trulyppo import runkey
 from trulyppo.chunk import Chunk, WeightsMessage
 from trulyppo.config import TrainConfig
-from trulyppo.evaluate import Episode, PolicyEvaluator, eval_seed
-from trulyppo.metrics import LearnerMetrics
+from trulyppo.errors import UserError
 from trulyppo.rollout import Collector
+from trulyppo_learner import checkpoint
 from trulyppo_learner.core import Learner, policy_spec
+from trulyppo_learner.evaluate import Episode, PolicyEvaluator, eval_seed
+from trulyppo_learner.metrics import LearnerMetrics
 
 log = logging.getLogger("trulyppo.learner")
 
@@ -61,7 +63,7 @@ RUN_OUTPUTS = (
 )
 
 
-class RunDirError(ValueError):
+class RunDirError(UserError, ValueError):
     """The run directory cannot be used as asked (it holds another run)."""
 
 

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from trulyppo import checkpoint
 from trulyppo.envs import make_env, probe_env
 from trulyppo.normalize import CLIP, EPS
 from trulyppo.policy import NumpyPolicy, PolicySpec
+from trulyppo_learner import checkpoint
 
 #: evaluation episode seeds start here (training envs use seed + env index, far below)
 EVAL_SEED_BASE = 1_000_000_000

@@ -41,6 +41,7 @@ import yaml
 
 from trulyppo import measures
 from trulyppo.config import ConfigError, TrainConfig, build_config
+from trulyppo.errors import UserError
 from trulyppo.surrogates import PARAM_KEYWORDS
 
 RUNS_DIR = "runs"
@@ -57,7 +58,7 @@ STOP_GRACE = 10.0
 _SAFE = re.compile(r"[^A-Za-z0-9_.-]+")
 
 
-class GridError(ValueError):
+class GridError(UserError, ValueError):
     """A grid argument is invalid; the message says which and why."""
 
 
@@ -251,7 +252,7 @@ def last_env_steps(path: Path) -> int:
 
 def train_command(plan: RunPlan, python: str = sys.executable) -> list[str]:
     """The `trulyppo train` command line of a run: resume if it has a checkpoint."""
-    base = [python, "-m", "trulyppo.cli", "--log-level", "WARNING", "train"]
+    base = [python, "-m", "trulyppo_app.cli", "--log-level", "WARNING", "train"]
     tail = ["--metrics-port", "0", "--no-progress"]
     if _has_checkpoint(plan.path):
         return [*base, "--resume", str(plan.path), *tail]
@@ -641,7 +642,7 @@ def env_report(env_id: str, runs: Sequence[RunResult]) -> list[str]:
 
 def write_report(out: Path, command: str | None = None) -> tuple[Path, list[Path]]:
     """DIR/results.md and DIR/<env>-figures.png from every run under DIR/runs."""
-    from trulyppo.plot import plot_runs
+    from trulyppo_learner.plot import plot_runs
 
     results = load_results(out)
     by_env: dict[str, list[RunResult]] = {}

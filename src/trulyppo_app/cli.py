@@ -1,7 +1,8 @@
-"""``trulyppo`` command line: train, eval, actor, plot.
+"""``trulyppo`` command line: train, eval, actor, plot, compare, preflight.
 
-This module is the composition root: the only place that knows both services
-(``trulyppo_learner`` and ``trulyppo_actor``); the services import the shared library only.
+The composition root (``trulyppo_app``, the top layer of docs/architecture.md): the only package
+that knows both services (``trulyppo_learner`` and ``trulyppo_actor``); the services import the
+shared library only, and the library imports neither.
 Every TrainConfig field has a flag (``--field-name``, help = the field's doc); the surrogate
 parameters have their own (``--epsilon --alpha --delta --beta --kl-target``).
 Bad input exits non-zero with one line on stderr, never a traceback.
@@ -27,7 +28,19 @@ from dataclasses import fields  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any, NoReturn  # noqa: E402
 
+from trulyppo.errors import UserError  # noqa: E402
+
 PROG = "trulyppo"
+#: what the command reports in one line: errors the user can fix (trulyppo.errors.UserError and
+#: its subclasses) and files that are missing or unreadable. Anything else is a bug or a failure
+#: of the machine: one line with its type, and the traceback at --log-level DEBUG.
+USER_ERRORS: tuple[type[BaseException], ...] = (
+    UserError,
+    FileNotFoundError,
+    PermissionError,
+    IsADirectoryError,
+    NotADirectoryError,
+)
 EXIT_USAGE = 2
 EXIT_FAILURE = 1
 SURROGATE_FLAGS = ("epsilon", "alpha", "delta", "beta", "kl_target")
@@ -490,9 +503,9 @@ def config_from_args(args: argparse.Namespace) -> Any:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from trulyppo.checkpoint import load_latest
     from trulyppo.config import TrainConfig
     from trulyppo.wire import ID_RULE, is_valid_id
+    from trulyppo_learner.checkpoint import load_latest
     from trulyppo_learner.run import InProcessRuntime, StopRequested, read_run_uuid, train
 
     if args.resume is not None:
@@ -510,7 +523,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         _fail(f"run id {run_id!r} must be {ID_RULE}")
     metrics = None
     if args.metrics_port:
-        from trulyppo.metrics import LearnerMetrics
+        from trulyppo_learner.metrics import LearnerMetrics
 
         metrics = LearnerMetrics(run_id, cfg.surrogate, cfg.env_id)
         try:
@@ -530,7 +543,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
             from trulyppo import runkey
             from trulyppo_actor.actor import RolloutActor
-            from trulyppo_learner.distributed import DistributedRuntime, runtime_options_from_args
+            from trulyppo_learner.distributed import DistributedRuntime
+            from trulyppo_learner.runtime_options import runtime_options_from_args
 
             key_file = run_dir / runkey.KEY_FILE
             if args.run_key_file:
@@ -569,7 +583,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from trulyppo.evaluate import evaluate
+    from trulyppo_learner.evaluate import evaluate
 
     if args.episodes <= 0:
         _fail("--episodes must be > 0")
@@ -582,7 +596,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from trulyppo.plot import plot_runs
+    from trulyppo_learner.plot import plot_runs
 
     info = plot_runs(args.run_dirs, args.out)
     print(
@@ -593,7 +607,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from trulyppo import compare as C
+    from trulyppo_app import compare as C
 
     try:
         envs = [e for raw in args.envs for e in C.parse_list(raw)]
@@ -638,7 +652,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_preflight(args: argparse.Namespace) -> int:
-    from trulyppo.preflight import DEFAULT_SECRETS, problems
+    from trulyppo_app.preflight import DEFAULT_SECRETS, problems
 
     names = args.secrets or list(DEFAULT_SECRETS)
     bad = problems(names)
@@ -671,8 +685,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(
         level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    from trulyppo.errors import USER_ERRORS
-
     code = EXIT_FAILURE
     try:
         code = COMMANDS[args.command](args)

@@ -32,6 +32,7 @@ from prometheus_client.core import HistogramMetricFamily, Metric
 from prometheus_client.utils import floatToGoString
 
 from trulyppo import __version__, wire
+from trulyppo.errors import ConfigError
 
 # ---------------------------------------------------------------------------------------------
 # Label names
@@ -537,7 +538,7 @@ class LearnerMetrics:
         ``OSError`` naming the address when it cannot be bound (e.g. already in use).
         """
         if isinstance(port, bool) or not isinstance(port, int) or not 0 < port < 65536:
-            raise ValueError(f"metrics port must be an integer in 1..65535, got {port!r}")
+            raise ConfigError(f"metrics port must be an integer in 1..65535, got {port!r}")
         if self._server is not None:
             raise RuntimeError(f"metrics already served on port {self._port}")
         try:

@@ -21,13 +21,15 @@ from typing import Any
 import numpy as np
 import torch
 
+from trulyppo.errors import UserError
+
 log = logging.getLogger(__name__)
 
 CKPT_DIR = "checkpoints"
 _NAME = re.compile(r"^ckpt-(\d{8})\.pt$")
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(UserError, RuntimeError):
     """No usable checkpoint (missing, corrupt, or of another format)."""
 
 

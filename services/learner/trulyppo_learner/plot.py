@@ -28,6 +28,8 @@ import matplotlib
 import numpy as np
 import yaml
 
+from trulyppo.errors import InputError
+
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # after matplotlib.use: the backend must be chosen first
 from matplotlib.ticker import FuncFormatter, LogLocator
@@ -93,9 +95,9 @@ def _read_jsonl(path: Path) -> list[dict[str, Any]]:
         except json.JSONDecodeError as e:
             if i == len(lines) - 1:
                 break
-            raise ValueError(f"{path}:{i + 1}: not valid JSON: {e}") from e
+            raise InputError(f"{path}:{i + 1}: not valid JSON: {e}") from e
         if not isinstance(obj, dict):
-            raise ValueError(f"{path}:{i + 1}: expected a JSON object, got {type(obj).__name__}")
+            raise InputError(f"{path}:{i + 1}: expected a JSON object, got {type(obj).__name__}")
         out.append(obj)
     return out
 
@@ -115,22 +117,22 @@ def load_run(run_dir: Path) -> RunData:
     """Load one run directory; ``ValueError`` naming the directory when it is not a run."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
-        raise ValueError(f"{run_dir}: not a directory")
+        raise InputError(f"{run_dir}: not a directory")
     updates_path = run_dir / "updates.jsonl"
     if not updates_path.is_file():
-        raise ValueError(f"{run_dir}: no updates.jsonl (not a trulyppo run directory?)")
+        raise InputError(f"{run_dir}: no updates.jsonl (not a trulyppo run directory?)")
     config: dict[str, Any] = {}
     config_path = run_dir / "config.yaml"
     if config_path.is_file():
         try:
             loaded = yaml.safe_load(config_path.read_text(encoding="utf-8"))
         except yaml.YAMLError as e:
-            raise ValueError(f"{run_dir}: config.yaml is not valid YAML: {e}") from e
+            raise InputError(f"{run_dir}: config.yaml is not valid YAML: {e}") from e
         if isinstance(loaded, dict):
             config = loaded
     rows = _read_jsonl(updates_path)
     if not rows:
-        raise ValueError(f"{run_dir}: updates.jsonl has no update records yet")
+        raise InputError(f"{run_dir}: updates.jsonl has no update records yet")
     keys = ("env_steps", "clip_fraction", "ratio_max", "kl_max", "entropy", "not_improved_fraction")
     updates = {k: _column(rows, k) for k in keys}
     episodes_path = run_dir / "episodes.jsonl"
@@ -252,7 +254,7 @@ def plot_runs(
     (the paper's protocol) when every run has them, else the training episodes.
     """
     if not run_dirs:
-        raise ValueError("no run directories given")
+        raise InputError("no run directories given")
     runs = [load_run(Path(d)) for d in run_dirs]
     label_of = {Path(k): v for k, v in (labels or {}).items()}
 
