@@ -96,23 +96,42 @@ class RewardScaler:
             self.returns.popitem(last=False)
 
     def scale(
-        self, rewards: np.ndarray, dones: np.ndarray, env_ids: np.ndarray, update: bool = True
+        self,
+        rewards: np.ndarray,
+        dones: np.ndarray,
+        env_ids: np.ndarray,
+        update: bool = True,
+        valid: np.ndarray | None = None,
     ) -> np.ndarray:
         """rewards/dones [T, V] of envs ``env_ids`` [V] -> scaled rewards. ``update``: fold the
         returns into the statistics (False for an untrusted sender: it is scaled like the
-        others but moves nothing)."""
+        others but moves nothing). ``valid`` [T, V] (``Chunk.valid``): invalid steps add no
+        reward to the running return, are left out of the statistics and end their stream's
+        return (a broken episode ends where it broke); their own scaled rewards are returned
+        but meaningless (the learner drops those samples)."""
         rewards = np.asarray(rewards, np.float64)
         T = rewards.shape[0]
         ret = np.array([self.returns.get(int(e), 0.0) for e in env_ids], np.float64)
         seen = np.empty_like(rewards)
-        for t in range(T):
-            ret = ret * self.gamma + rewards[t]
-            seen[t] = ret
-            if self.reset:
-                ret = np.where(dones[t], 0.0, ret)
+        if valid is None or valid.all():
+            for t in range(T):
+                ret = ret * self.gamma + rewards[t]
+                seen[t] = ret
+                if self.reset:
+                    ret = np.where(dones[t], 0.0, ret)
+            seen_valid = seen.reshape(-1)
+        else:
+            ret[~valid[0]] = 0.0  # the episode carried over from the previous chunk broke
+            # a broken episode always ends where it broke; a finished one only with the reset
+            ends = (dones | ~valid) if self.reset else ~valid
+            for t in range(T):
+                ret = ret * self.gamma + np.where(valid[t], rewards[t], 0.0)
+                seen[t] = ret
+                ret = np.where(ends[t], 0.0, ret)
+            seen_valid = seen[valid]
         self._store(env_ids, ret)
         if update:
-            self.rms.update(seen.reshape(-1))
+            self.rms.update(seen_valid)
         return np.clip(rewards / np.sqrt(self.rms.var + EPS), -self.clip, self.clip)
 
     def forget(self, env_id: int) -> None:

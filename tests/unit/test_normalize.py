@@ -242,3 +242,53 @@ def test_reward_scaler_without_update_moves_no_statistic() -> None:
     out = s.scale(np.full((4, 1), 1e6), np.zeros((4, 1), bool), np.array([99]), update=False)
     assert (s.rms.var, s.rms.count) == (var, count)
     np.testing.assert_allclose(out, np.clip(1e6 / np.sqrt(var + 1e-8), -10, 10))
+
+
+def test_reward_scaler_valid_mask_hand_values() -> None:
+    """``valid``: an invalid step adds nothing, is not seen and ends its stream's return; a
+    stream whose first step is invalid drops the return carried from the previous chunk."""
+    s = RewardScaler(gamma=0.5)
+    s.returns[0] = 2.0  # carried into this chunk; env 0 breaks at once
+    rew = np.array([[1.0, 2.0], [1.0, 4.0], [1.0, 8.0], [1.0, 2.0]])
+    dones = np.array([[False, True], [False, False], [False, False], [False, False]])
+    valid = np.array([[False, True], [True, False], [True, True], [True, True]])
+    out = s.scale(rew, dones, np.array([0, 1]), valid=valid)
+    # env 0: 0 (invalid, carried 2 dropped), 1, 1.5, 1.75 ; env 1: 2 (done), 0 (invalid), 8, 6
+    assert (s.returns[0], s.returns[1]) == (1.75, 6.0)
+    seen = np.array([2.0, 1.0, 1.5, 8.0, 1.75, 6.0])  # valid steps, row-major
+    _, var, count = pooled(seen)
+    assert s.rms.var == pytest.approx(var, rel=1e-12)
+    assert s.rms.count == pytest.approx(count)
+    np.testing.assert_allclose(out, rew / np.sqrt(var + 1e-8), rtol=1e-12)
+
+
+def test_reward_scaler_valid_mask_without_reset_ends_only_broken_episodes() -> None:
+    s = RewardScaler(gamma=0.5, reset=False)
+    rew = np.array([[1.0], [1.0], [1.0], [1.0]])
+    dones = np.array([[True], [False], [False], [False]])
+    valid = np.array([[True], [False], [True], [True]])
+    s.scale(rew, dones, np.array([0]), valid=valid)
+    # 1 (the done does not reset), 0.5 -> invalid: cut to 0, 1, 1.5
+    _, var, _ = pooled(np.array([1.0, 1.0, 1.5]))
+    assert s.rms.var == pytest.approx(var, rel=1e-12)
+    assert s.returns[0] == 1.5
+
+
+def test_reward_scaler_all_valid_mask_equals_no_mask() -> None:
+    rng = np.random.default_rng(5)
+    a, b = RewardScaler(0.99), RewardScaler(0.99)
+    for _ in range(3):
+        rew, dones = rng.normal(size=(16, 3)), rng.random((16, 3)) < 0.2
+        ids = np.array([2, 0, 1])
+        got = a.scale(rew, dones, ids, valid=np.ones((16, 3), bool))
+        np.testing.assert_array_equal(got, b.scale(rew, dones, ids))
+    assert (a.rms.var, a.rms.count, dict(a.returns)) == (b.rms.var, b.rms.count, dict(b.returns))
+
+
+def test_reward_scaler_valid_mask_without_update_moves_no_statistic() -> None:
+    s = RewardScaler(0.99)
+    var, count = s.rms.var, s.rms.count
+    valid = np.array([[True], [False]])
+    s.scale(np.ones((2, 1)), np.zeros((2, 1), bool), np.array([0]), update=False, valid=valid)
+    assert (s.rms.var, s.rms.count) == (var, count)
+    assert s.returns[0] == 0.0  # the broken episode's return is still cut

@@ -35,7 +35,7 @@ from trulyppo.chunk import Chunk, WeightsMessage
 from trulyppo.config import TrainConfig
 from trulyppo.envs import probe_env
 from trulyppo.gae import gae, normalize_advantages
-from trulyppo.normalize import EPS, RewardScaler, RunningMeanStd, normalize_obs
+from trulyppo.normalize import RewardScaler, RunningMeanStd, normalize_obs
 from trulyppo.policy import ActorCritic, PolicySpec
 from trulyppo.surrogates import make_surrogate
 from trulyppo.update import Batch, UpdateSettings, UpdateStats, make_updater
@@ -169,11 +169,9 @@ class Learner:
             own = self.is_managed(c.actor_id)
             if not cfg.normalize_reward:
                 rewards = c.rewards
-            elif all_valid:
-                rewards = self.reward_scaler.scale(c.rewards, dones, c.env_ids, update=own)
             else:
-                rewards = _scale_masked(
-                    self.reward_scaler, c.rewards, dones, c.valid, c.env_ids, update=own
+                rewards = self.reward_scaler.scale(
+                    c.rewards, dones, c.env_ids, update=own, valid=None if all_valid else c.valid
                 )
             final_values = np.zeros((T, V))
             final_values.reshape(-1)[c.final_index] = c.final_values
@@ -322,33 +320,6 @@ class Learner:
         self.episodes = int(st["episodes"])
         self.recent_returns = deque((float(x) for x in st["recent_returns"]), maxlen=10)
         self.rng.bit_generator.state = _rng_state_from_plain(st["rng"])
-
-
-def _scale_masked(
-    scaler: RewardScaler,
-    rewards: np.ndarray,
-    dones: np.ndarray,
-    valid: np.ndarray,
-    env_ids: np.ndarray,
-    update: bool = True,
-) -> np.ndarray:
-    """``RewardScaler.scale`` for a chunk with invalid samples: they neither feed the return
-    statistics nor carry a running return across them (a broken episode ends where it broke)."""
-    rewards = np.asarray(rewards, np.float64)
-    T = rewards.shape[0]
-    ret = np.array([scaler.returns.get(int(e), 0.0) for e in env_ids], np.float64)
-    ret[~valid[0]] = 0.0  # the episode carried over from the previous chunk is the broken one
-    seen = np.empty_like(rewards)
-    # a broken episode always ends where it broke; a finished one only if the scaler resets
-    ends = (dones | ~valid) if scaler.reset else ~valid
-    for t in range(T):
-        ret = ret * scaler.gamma + np.where(valid[t], rewards[t], 0.0)
-        seen[t] = ret
-        ret = np.where(ends[t], 0.0, ret)
-    scaler._store(env_ids, ret)
-    if update:
-        scaler.rms.update(seen[valid])
-    return np.clip(rewards / np.sqrt(scaler.rms.var + EPS), -scaler.clip, scaler.clip)
 
 
 def _skipped_stats() -> UpdateStats:
