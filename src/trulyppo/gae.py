@@ -10,6 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 
+#: the column walk runs for chunks of fewer envs than this; wider ones take the numpy row loop
+#: (crossover ~10 envs: benchmarks/bench_collector.py)
+_COLUMN_WALK_MAX = 8
+
 
 def gae(
     rewards: np.ndarray,
@@ -32,12 +36,32 @@ def gae(
     done = np.logical_or(terminated, truncated)
     delta = rewards + gamma * next_values - values
     carry = gamma * lam * (1.0 - done)
-    adv = np.empty_like(values)
-    last = np.zeros(values.shape[1:], np.float64)
-    for t in range(T - 1, -1, -1):
-        last = delta[t] + carry[t] * last
-        adv[t] = last
+    # A_t = td_t + gamma lambda (1 - done_t) A_{t+1}, A_T = 0 (docs/algorithm.md "The update", 3)
+    if delta.size < _COLUMN_WALK_MAX * T:
+        adv = _walk_columns(delta.reshape(T, -1), carry.reshape(T, -1)).reshape(values.shape)
+    else:
+        adv = np.empty_like(values)
+        last = np.zeros(values.shape[1:], np.float64)
+        for t in range(T - 1, -1, -1):
+            last = delta[t] + carry[t] * last
+            adv[t] = last
     return adv, adv + values
+
+
+def _walk_columns(delta: np.ndarray, carry: np.ndarray) -> np.ndarray:
+    """The recursion per env column [T, V] on Python floats: the float64 multiply and add of
+    the numpy row loop (same operations, same order: bit-identical) without a numpy call per
+    step, ~0.1 ms per 1024-step column against ~1 ms for the row loop at any width."""
+    T = delta.shape[0]
+    cols = []
+    for d, c in zip(delta.T.tolist(), carry.T.tolist(), strict=True):
+        last = 0.0
+        col = [0.0] * T
+        for t in range(T - 1, -1, -1):
+            last = d[t] + c[t] * last
+            col[t] = last
+        cols.append(col)
+    return np.ascontiguousarray(np.array(cols, np.float64).T)
 
 
 def normalize_advantages(adv: np.ndarray, eps: float = 1e-8) -> np.ndarray:

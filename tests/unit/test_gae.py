@@ -31,6 +31,29 @@ def reference_gae(rewards, values, term, trunc, final_values, bootstrap, gamma, 
     return adv_a, adv_a + np.asarray(values, np.float64)
 
 
+def numpy_rows_gae(
+    rewards, values, terminated, truncated, final_values, bootstrap_values, gamma, lam
+):
+    """The previous implementation (one numpy row op per step), kept to hold the Python-float
+    recursion of ``gae`` to it bit for bit: the determinism tests compare logs exactly."""
+    T = rewards.shape[0]
+    values = np.asarray(values, np.float64)
+    next_values = np.empty_like(values)
+    next_values[:-1] = values[1:]
+    next_values[-1] = bootstrap_values
+    next_values = np.where(truncated, final_values, next_values)
+    next_values = np.where(terminated, 0.0, next_values)
+    done = np.logical_or(terminated, truncated)
+    delta = rewards + gamma * next_values - values
+    carry = gamma * lam * (1.0 - done)
+    adv = np.empty_like(values)
+    last = np.zeros(values.shape[1:], np.float64)
+    for t in range(T - 1, -1, -1):
+        last = delta[t] + carry[t] * last
+        adv[t] = last
+    return adv, adv + values
+
+
 def _random_case(seed: int, T: int = 23, V: int = 4, p_term=0.1, p_trunc=0.1):
     rng = np.random.default_rng(seed)
     term = rng.random((T, V)) < p_term
@@ -150,3 +173,28 @@ def test_normalize_advantages() -> None:
     np.testing.assert_array_equal(z, 0.0)
     # hand values: [1, 3] -> mean 2, std 1 -> [-1, 1] (up to eps)
     np.testing.assert_allclose(normalize_advantages(np.array([1.0, 3.0])), [-1.0, 1.0], atol=1e-7)
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize(("T", "V"), [(1024, 1), (1024, 16), (37, 3), (1, 1), (1, 5)])
+def test_gae_equals_the_numpy_row_recursion_bit_for_bit(seed, T, V) -> None:
+    case = _random_case(seed, T=T, V=V, p_term=0.02, p_trunc=0.02)
+    case["rewards"] *= 10.0 ** np.random.default_rng(seed).integers(-3, 4)  # magnitudes vary
+    for dtype in (np.float64, np.float32):
+        c = {k: (v.astype(dtype) if v.dtype.kind == "f" else v) for k, v in case.items()}
+        adv, ret = gae(**c, gamma=0.99, lam=0.95)
+        radv, rret = numpy_rows_gae(**c, gamma=0.99, lam=0.95)
+        assert adv.dtype == radv.dtype == np.float64
+        assert adv.flags.c_contiguous
+        np.testing.assert_array_equal(adv, radv, strict=True)
+        np.testing.assert_array_equal(ret, rret, strict=True)
+
+
+def test_gae_accepts_a_single_stream_of_shape_t() -> None:
+    case = _random_case(11, T=50, V=1)
+    flat = {k: v.reshape(-1) if k != "bootstrap_values" else v[0] for k, v in case.items()}
+    adv, ret = gae(**flat, gamma=0.99, lam=0.95)
+    radv, rret = numpy_rows_gae(**flat, gamma=0.99, lam=0.95)
+    assert adv.shape == (50,)
+    np.testing.assert_array_equal(adv, radv, strict=True)
+    np.testing.assert_array_equal(ret, rret, strict=True)
