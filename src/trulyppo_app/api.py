@@ -33,7 +33,7 @@ from trulyppo.policy import NumpyPolicy
 from trulyppo.wire import ID_RULE, is_valid_id
 from trulyppo_learner import checkpoint
 from trulyppo_learner.evaluate import EvalResult, evaluate, load_policy
-from trulyppo_learner.plot import _read_jsonl
+from trulyppo_learner.jsonl import read_records
 from trulyppo_learner.run import (
     CONFIG_FILE,
     EPISODES_FILE,
@@ -179,8 +179,7 @@ class Run:
         return self._records(EVALS_FILE)
 
     def _records(self, name: str) -> list[dict[str, Any]]:
-        path = self.run_dir / name
-        return _read_jsonl(path) if path.exists() else []
+        return read_records(self.run_dir / name, missing_ok=True)
 
     def policy(self) -> Policy:
         """The policy of the latest checkpoint."""
