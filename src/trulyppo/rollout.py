@@ -122,14 +122,15 @@ class Collector:
         # no clipping = bounds of +-inf (the same code path, the raw sample reaches env.step)
         self.low = np.asarray(info.action_low) if spec.is_box and clip_actions else None
         self.high = np.asarray(info.action_high) if spec.is_box and clip_actions else None
-        self.obs = np.stack(
-            [
-                np.asarray(env.reset(seed=seed + int(i))[0], np.float64).reshape(-1)
-                for env, i in zip(self.envs, env_ids, strict=True)
-            ]
-        )
-        self.ep_return = np.zeros(len(env_ids))
-        self.ep_length = np.zeros(len(env_ids), np.int64)
+        first = [
+            env.reset(seed=seed + int(i))[0] for env, i in zip(self.envs, env_ids, strict=True)
+        ]
+        #: the observations are not 1-D (each is then flattened before it is stored)
+        self._ravel = any(np.ndim(o) != 1 for o in first)
+        self.obs = np.stack([np.asarray(o, np.float64).reshape(-1) for o in first])
+        #: the running episodes' return and length per env (Python numbers: updated per step)
+        self.ep_return = [0.0] * len(env_ids)
+        self.ep_length = [0] * len(env_ids)
         self.seq = 0
         self.policy: NumpyPolicy | None = None
         self.norm_mean: np.ndarray | None = None
@@ -171,7 +172,7 @@ class Collector:
         np.maximum(out, -CLIP, out=out)
         return out
 
-    def collect(self) -> Chunk:
+    def collect(self) -> Chunk:  # one body: the step loop is the hot path, a call per env costs
         """Step every env ``steps_per_env`` times and return the chunk."""
         if self.policy is None:
             raise RuntimeError("collect() before set_weights()")
@@ -180,7 +181,9 @@ class Collector:
         T, V, D = self.steps, len(self.envs), self.spec.obs_dim
         P = self.spec.dist_param_dim
         A = self.spec.act_dim
-        obs_buf = np.empty((T, V, D), np.float64)
+        # row t + 1 receives the observations step t returns; row T is the chunk-end bootstrap
+        obs_buf = np.empty((T + 1, V, D), np.float64)
+        obs_buf[0] = self.obs
         act_buf = np.empty((T, V, A), policy.dtype) if box else np.empty((T, V), np.int64)
         logp_buf = np.empty((T, V), policy.dtype)
         dist_buf = np.empty((T, V, P), policy.dtype)
@@ -199,32 +202,44 @@ class Collector:
         ep_ret: list[float] = []
         ep_len: list[int] = []
         ep_t: list[int] = []
+        ep_return, ep_length = self.ep_return, self.ep_length
         rngs = self.rngs
         envs = self.envs
         warn = self._warn
+        ravel = self._ravel
         lim = DEFAULT_MAX_ABS
         low = self.low if self.low is not None else np.full(A, -np.inf)
         high = self.high if self.high is not None else np.full(A, np.inf)
+        # normalize_obs's arithmetic (the sqrt hoisted in set_weights) into one reused buffer
+        mean_o = self.norm_mean if self.normalize and self.norm_denom is not None else None
+        denom_o = self.norm_denom
+        x_buf = np.empty((V, D), np.float64)
         t_inf = t_env = 0.0
         clock = time.perf_counter
         t0 = clock()
-        obs = self.obs
         for t in range(T):
             ta = self.progress = clock()
-            obs_buf[t] = obs
+            obs = obs_buf[t]
+            x = obs
+            if mean_o is not None:
+                x = np.subtract(obs, mean_o, out=x_buf)
+                x /= denom_o
+                np.minimum(x, CLIP, out=x)
+                np.maximum(x, -CLIP, out=x)
             if box:
-                actions, logp, mean, values = policy.act_box(self._norm(obs), rngs)
+                actions, logp, mean, values = policy.act_box(x, rngs)
                 dist_buf[t, :, :A] = mean
                 env_actions = np.minimum(np.maximum(actions, low), high)
             else:
-                actions, logp, params, values = policy.sample(self._norm(obs), rngs)
+                actions, logp, params, values = policy.sample(x, rngs)
                 dist_buf[t] = params
                 env_actions = actions
             act_buf[t] = actions
             logp_buf[t] = logp
             val_buf[t] = values
             tb = clock()
-            next_obs = np.empty_like(obs)
+            next_obs = obs_buf[t + 1]
+            rew = rew_buf[t]
             for i in range(V):
                 env = envs[i]
                 try:
@@ -232,7 +247,7 @@ class Collector:
                 except Exception as e:  # a crashing simulator must not kill the actor
                     why = f"{type(e).__name__}: {str(e)[:200]}"
                     next_obs[i] = self._broken(i, t, "step", why, valid, ep_start, errors)
-                    rew_buf[t, i] = 0.0
+                    rew[i] = 0.0
                     continue
                 w = warn[i]
                 if w is not None:
@@ -241,49 +256,51 @@ class Collector:
                         num[:] = 0
                         why = "MuJoCo reported an unstable simulation (bad qpos/qvel/qacc/ctrl)"
                         next_obs[i] = self._broken(i, t, "unstable", why, valid, ep_start, errors)
-                        rew_buf[t, i] = 0.0
+                        rew[i] = 0.0
                         continue
+                r = float(r)  # the float64 the buffer stores; float += is ~10x a numpy scalar's
                 if not -lim <= r <= lim:  # NaN fails both comparisons
                     reason = "nonfinite" if not math.isfinite(r) else "magnitude"
                     why = f"reward {r!r}"
                     next_obs[i] = self._broken(i, t, reason, why, valid, ep_start, errors)
-                    rew_buf[t, i] = 0.0
+                    rew[i] = 0.0
                     continue
-                rew_buf[t, i] = r
-                self.ep_return[i] += r
-                self.ep_length[i] += 1
+                rew[i] = r
+                ep_return[i] += r
+                ep_length[i] += 1
                 if term or trunc:
                     fo = np.asarray(o, np.float64).reshape(-1)
                     if not np.abs(fo).max() <= lim:
                         reason = "magnitude" if np.isfinite(fo).all() else "nonfinite"
                         why = "final observation out of bounds"
                         next_obs[i] = self._broken(i, t, reason, why, valid, ep_start, errors)
-                        rew_buf[t, i] = 0.0
+                        rew[i] = 0.0
                         continue
                     term_buf[t, i] = bool(term)
                     trunc_buf[t, i] = bool(trunc) and not term
                     if trunc_buf[t, i]:
                         final_index.append(t * V + i)
                         final_obs.append(fo)
-                    ep_ret.append(float(self.ep_return[i]))
-                    ep_len.append(int(self.ep_length[i]))
+                    ep_ret.append(ep_return[i])
+                    ep_len.append(ep_length[i])
                     ep_t.append(t)
-                    self.ep_return[i] = 0.0
-                    self.ep_length[i] = 0
+                    ep_return[i] = 0.0
+                    ep_length[i] = 0
                     ep_start[i] = t + 1
-                    o = self._reset(i, errors)
-                next_obs[i] = np.ravel(o)
+                    next_obs[i] = self._reset(i, errors)
+                    continue
+                next_obs[i] = np.ravel(o) if ravel else o
             if not np.abs(next_obs).max() <= lim:  # one check per step for all V envs
                 ok = (np.abs(next_obs) <= lim).all(axis=1)
                 for j in np.flatnonzero(~ok).tolist():
                     reason = "magnitude" if np.isfinite(next_obs[j]).all() else "nonfinite"
                     why = "observation out of bounds"
                     next_obs[j] = self._broken(j, t, reason, why, valid, ep_start, errors)
-                    rew_buf[t, j] = 0.0
-            obs = next_obs
+                    rew[j] = 0.0
             t_inf += tb - ta
             t_env += clock() - tb
-        self.obs = obs
+        obs = obs_buf[T]
+        self.obs = obs.copy()
         fobs = np.stack(final_obs) if final_obs else np.zeros((0, D))
         fval = policy.value(self._norm(fobs)) if final_obs else np.zeros(0, policy.dtype)
         chunk = Chunk(
@@ -292,7 +309,7 @@ class Collector:
             seq=self.seq,
             policy_version=self.policy_version,
             env_ids=self.env_ids.copy(),
-            obs=obs_buf,
+            obs=obs_buf[:T],
             actions=act_buf,
             logp=logp_buf,
             dist_params=dist_buf,
@@ -303,7 +320,7 @@ class Collector:
             final_index=np.asarray(final_index, np.int64),
             final_obs=fobs,
             final_values=np.asarray(fval),
-            bootstrap_obs=obs.copy(),
+            bootstrap_obs=obs,
             bootstrap_values=policy.value(self._norm(obs)),
             episode_returns=np.asarray(ep_ret, np.float64),
             episode_lengths=np.asarray(ep_len, np.int64),

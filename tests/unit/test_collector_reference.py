@@ -12,6 +12,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from trulyppo.normalize import normalize_obs
 from trulyppo.policy import ActorCritic, NumpyPolicy, PolicySpec
 from trulyppo.rollout import Collector
 
@@ -70,3 +71,54 @@ def test_collector_equals_a_manual_replay() -> None:
     assert chunk.valid.all()
     # some samples really were outside the bounds (the clip mattered)
     assert np.abs(chunk.actions).max() > 2.0
+
+
+def test_two_envs_normalised_across_chunks_equal_a_batched_replay() -> None:
+    """Two envs in one forward, observation normalisation on, an episode spanning two chunks:
+    raw observations stored, normalised ones fed to the policy, the return summed across the
+    chunk boundary, and chunk k's bootstrap observation is chunk k + 1's first."""
+    spec = PolicySpec(3, "box", 1, (16, 16), init_log_std=0.0)
+    state = ActorCritic(spec, seed=3, dtype=torch.float32).numpy_state()
+    norm = {"mean": np.array([0.3, -0.2, 0.5]), "var": np.array([0.5, 2.0, 9.0])}
+    T2 = 150  # the time limit (200) falls inside the second chunk
+    col = Collector("Pendulum-v1", [0, 1], SEED, spec, T2, "ref", "inproc-0")
+    col.set_weights(1, state, norm)
+    chunks = [col.collect(), col.collect()]
+    col.close()
+
+    policy = NumpyPolicy(spec, state)
+    envs = [gym.make("Pendulum-v1") for _ in range(2)]
+    rngs = [np.random.default_rng([SEED, i]) for i in range(2)]
+    obs = np.stack([np.asarray(e.reset(seed=SEED + i)[0], np.float64) for i, e in enumerate(envs)])
+    ret = [0.0, 0.0]
+    returns: list[float] = []
+    for c in chunks:
+        assert c.obs.shape == (T2, 2, 3)
+        for t in range(T2):
+            assert c.obs[t].tolist() == obs.tolist()
+            x = normalize_obs(obs, norm)
+            actions, logp, mean, values = policy.act_box(x, rngs)
+            np.testing.assert_array_equal(c.actions[t], actions)
+            np.testing.assert_array_equal(c.logp[t], logp)
+            np.testing.assert_array_equal(c.dist_params[t, :, :1], mean)
+            np.testing.assert_array_equal(c.values[t], values)
+            nxt = np.empty_like(obs)
+            for i, env in enumerate(envs):
+                # the bounds are float64, so the env gets the float64 of the float32 sample
+                o, r, _, trunc, _ = env.step(np.clip(actions[i].astype(np.float64), -2.0, 2.0))
+                assert c.rewards[t, i] == r
+                ret[i] += float(r)
+                if trunc:
+                    returns.append(ret[i])
+                    ret[i] = 0.0
+                    o, _ = env.reset()
+                nxt[i] = o
+            obs = nxt
+        np.testing.assert_array_equal(c.bootstrap_obs, obs)
+        np.testing.assert_array_equal(c.bootstrap_values, policy.value(normalize_obs(obs, norm)))
+    for env in envs:
+        env.close()
+    assert chunks[0].episode_returns.size == 0
+    assert chunks[1].episode_returns.tolist() == returns  # summed in the same order: exact
+    np.testing.assert_array_equal(chunks[1].episode_lengths, [200, 200])
+    np.testing.assert_array_equal(chunks[1].episode_end_t, [49, 49])
