@@ -118,9 +118,12 @@ import zenoh
 
 from trulyppo import wire
 from trulyppo.errors import ConfigError, UserError
+from trulyppo.transport_defaults import DEFAULT_ENDPOINT, DEFAULT_MAX_MESSAGE_BYTES, DEFAULT_PORT
 
 __all__ = [
     "DEFAULT_ENDPOINT",
+    "DEFAULT_MAX_MESSAGE_BYTES",
+    "DEFAULT_PORT",
     "HEARTBEAT_QOS",
     "KEY_PREFIX",
     "TRAJ_QOS",
@@ -152,9 +155,6 @@ __all__ = [
 ]
 
 KEY_PREFIX = "trulyppo"
-#: where the learner listens by default (loopback only)
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-DEFAULT_MAX_MESSAGE_BYTES = 16 << 20
 
 Mode = Literal["peer", "client", "router"]
 _MODES: tuple[str, ...] = ("peer", "client", "router")
@@ -328,12 +328,12 @@ class ZenohSettings:
 
     # --- convenience constructors ------------------------------------------------------------
     @classmethod
-    def loopback_learner(cls, port: int = 7447, **kw: Any) -> ZenohSettings:
+    def loopback_learner(cls, port: int = DEFAULT_PORT, **kw: Any) -> ZenohSettings:
         """The default learner: a peer listening on ``tcp/127.0.0.1:<port>``."""
         return cls(mode="peer", listen=(f"tcp/127.0.0.1:{port}",), **kw)
 
     @classmethod
-    def loopback_actor(cls, port: int = 7447, **kw: Any) -> ZenohSettings:
+    def loopback_actor(cls, port: int = DEFAULT_PORT, **kw: Any) -> ZenohSettings:
         """The default actor: a peer connecting to the loopback learner."""
         return cls(mode="peer", connect=(f"tcp/127.0.0.1:{port}",), **kw)
 
@@ -1073,7 +1073,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         settings = ZenohSettings(
             mode="router",
-            listen=tuple(args.listen or (() if args.config else ("tcp/127.0.0.1:7447",))),
+            listen=tuple(args.listen or (() if args.config else (DEFAULT_ENDPOINT,))),
             connect=tuple(args.connect or ()),
             config_file=args.config,
             auth_dictionary_file=args.auth_dictionary,

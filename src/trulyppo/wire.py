@@ -229,6 +229,7 @@ WEIGHTS_DEPTH: Final = 4
 CONTROL_DEPTH: Final = 1
 #: default ``max_bytes`` of control messages
 MAX_CONTROL_BYTES: Final = 4096
+#: longest run id or actor id (:data:`ID_RE`)
 MAX_ACTOR_ID_LEN: Final = 64
 MAX_NAME_LEN: Final = 128  # surrogate name, mode
 MAX_INT64: Final = 2**63 - 1
@@ -239,15 +240,26 @@ MAX_TIME: Final = 1e11
 
 #: run ids and actor ids: each becomes one Zenoh key segment (and a run id a directory name):
 #: 1-64 chars of [A-Za-z0-9_.:-], the first a letter or digit (so never "." or "..")
-ID_RE: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.:\-]{0,63}")
-ID_RULE: Final = "1-64 characters of [A-Za-z0-9_.:-] starting with a letter or digit"
+_ID_CHARS: Final = r"A-Za-z0-9_.:\-"
+ID_RE: Final = re.compile(rf"[A-Za-z0-9][{_ID_CHARS}]{{0,{MAX_ACTOR_ID_LEN - 1}}}")
+ID_RULE: Final = (
+    f"1-{MAX_ACTOR_ID_LEN} characters of [A-Za-z0-9_.:-] starting with a letter or digit"
+)
 _ACTOR_ID_RE: Final = ID_RE
+_NOT_ID_CHAR: Final = re.compile(rf"[^{_ID_CHARS}]")
 _NAME_RE: Final = re.compile(r"[A-Za-z0-9_.:\-]{1,128}")
 
 
 def is_valid_id(value: object) -> bool:
     """True for a valid run id or actor id (:data:`ID_RULE`)."""
     return type(value) is str and ID_RE.fullmatch(value) is not None
+
+
+def id_part(text: str, max_len: int = MAX_ACTOR_ID_LEN) -> str:
+    """``text`` made fit for an id (:data:`ID_RULE`): every other character becomes ``_``, the
+    leading ones that may not start an id are dropped, at most ``max_len`` are kept ('' if none
+    is left)."""
+    return _NOT_ID_CHAR.sub("_", text).lstrip("_.:-")[:max_len]
 
 
 def is_valid_actor_id(actor_id: object) -> bool:

@@ -63,7 +63,9 @@ class ActorLoop:
         #: stop when no new weights came for this long (None: never; standalone actors set it)
         self.idle_timeout = idle_timeout
         self.spec = settings.spec()
-        self.max_bytes = int(settings.zenoh.get("max_message_bytes", 16 << 20))
+        self.max_bytes = int(
+            settings.zenoh.get("max_message_bytes", transport.DEFAULT_MAX_MESSAGE_BYTES)
+        )
         if not settings.run_key:
             raise ValueError("the actor settings carry no run key (trulyppo.runkey)")
         #: weights must verify under this key (wire.weights_mac) to be even looked at
