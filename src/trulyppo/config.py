@@ -1,21 +1,23 @@
 """Typed training configuration with the paper's presets (docs/algorithm.md).
 
 One flat frozen dataclass; every field has a one-line doc (``metadata["doc"]``), which is also
-its ``--flag`` help text. Values are validated at construction. Precedence when building a
-config: preset (by env and surrogate) < YAML file (``--config``) < command-line flags.
+its ``--flag`` help text; the flag, the ``TRULYPPO_*`` variable and the YAML key come from
+:mod:`trulyppo.settings`. Values are validated at construction. Precedence when building a
+config: preset (by env and surrogate) < YAML file (``--config``) < TRULYPPO_* environment <
+command-line flags.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
-from dataclasses import MISSING, asdict, dataclass, field, fields, replace
+from dataclasses import MISSING, asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
 import yaml
 
 from trulyppo.errors import ConfigError
+from trulyppo.settings import RUNTIME_SECTION, check_types, read_yaml, setting
 from trulyppo.surrogates import DEFAULTS as SURROGATE_DEFAULTS
 from trulyppo.surrogates import SURROGATES, make_surrogate
 
@@ -26,10 +28,8 @@ ENGINES = ("fast", "autograd")
 DTYPES = ("float32", "float64")
 
 
-def _f(default: Any, doc: str, **kw: Any) -> Any:
-    if isinstance(default, dict | list | tuple) and not isinstance(default, tuple):
-        return field(default_factory=lambda: type(default)(default), metadata={"doc": doc, **kw})
-    return field(default=default, metadata={"doc": doc, **kw})
+#: a documented field: its flag, TRULYPPO_* variable and YAML key come from trulyppo.settings
+_f = setting
 
 
 @dataclass(frozen=True)
@@ -37,7 +37,12 @@ class TrainConfig:
     """Everything a training run needs; written to ``RUN_DIR/config.yaml``."""
 
     # --- what to train -----------------------------------------------------------------------
-    env_id: str = _f("Hopper-v5", "Gymnasium environment id (Box or Discrete actions)")
+    env_id: str = _f(
+        "Hopper-v5",
+        "Gymnasium environment id (Box or Discrete actions)",
+        flag="--env",
+        dest="env_id",
+    )
     surrogate: str = _f("truly-ppo", "surrogate objective, one of trulyppo.surrogates.SURROGATES")
     surrogate_params: dict[str, float] = _f(
         {},
@@ -101,16 +106,7 @@ class TrainConfig:
 
     # ------------------------------------------------------------------------------------------
     def __post_init__(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if f.type in ("int", "float") and isinstance(v, bool):
-                raise ConfigError(f"{f.name} must be a number, got {v!r}")
-            if f.type == "float" and not (isinstance(v, int | float) and math.isfinite(v)):
-                raise ConfigError(f"{f.name} must be a finite number, got {v!r}")
-            if f.type == "int" and not isinstance(v, int):
-                raise ConfigError(f"{f.name} must be an integer, got {v!r}")
-            if f.type == "bool" and not isinstance(v, bool):
-                raise ConfigError(f"{f.name} must be true or false, got {v!r}")
+        check_types(self, ("int", "float", "bool"))  # env_id and hidden: their own messages
         if not isinstance(self.env_id, str) or not self.env_id:
             raise ConfigError("env_id must be a non-empty string")
         _choice("surrogate", self.surrogate, tuple(SURROGATES))
@@ -325,17 +321,8 @@ def build_config(
     """preset < YAML < overrides. ``discrete`` tells the preset the action space (None: probe)."""
     data: dict[str, Any] = {}
     if yaml_path is not None:
-        try:
-            loaded = yaml.safe_load(Path(yaml_path).read_text())
-        except OSError as e:
-            raise ConfigError(f"cannot read config file {yaml_path}: {e.strerror}") from None
-        except yaml.YAMLError as e:
-            raise ConfigError(f"config file {yaml_path} is not valid YAML: {e}") from None
-        if loaded is None:
-            loaded = {}
-        if not isinstance(loaded, Mapping):
-            raise ConfigError(f"config file {yaml_path} must hold a mapping of keys to values")
-        data.update(loaded)
+        data.update(read_yaml(Path(yaml_path)))
+        data.pop(RUNTIME_SECTION, None)  # RuntimeOptions' section, read by its own layers
     # surrogate params merge key by key across the layers
     sp: dict[str, float] = {}
     for layer in (data, overrides):
