@@ -19,12 +19,10 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import logging  # noqa: E402
-import re  # noqa: E402
 import secrets  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
-from collections.abc import Sequence  # noqa: E402
-from dataclasses import fields  # noqa: E402
+from collections.abc import Callable, Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any, NoReturn  # noqa: E402
 
@@ -44,12 +42,27 @@ USER_ERRORS: tuple[type[BaseException], ...] = (
 EXIT_USAGE = 2
 EXIT_FAILURE = 1
 SURROGATE_FLAGS = ("epsilon", "alpha", "delta", "beta", "kl_target")
-#: flags whose name differs from the field name
-FLAG_NAMES = {"env_id": "--env"}
 
 
 class OneLineParser(argparse.ArgumentParser):
-    """argparse, but a usage error is one line: ``trulyppo: error: ...``."""
+    """argparse, but a usage error is one line: ``trulyppo: error: ...``; its ``resolvers``
+    run on the parsed namespace (layering the environment and the YAML under the flags), and
+    a bad value they find is a usage error too."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.resolvers: list[Callable[[argparse.Namespace], None]] = []
+
+    def parse_known_args(  # type: ignore[override]
+        self, args: Sequence[str] | None = None, namespace: argparse.Namespace | None = None
+    ) -> tuple[argparse.Namespace, list[str]]:
+        ns, rest = super().parse_known_args(args, namespace)
+        for resolve in self.resolvers:
+            try:
+                resolve(ns)
+            except UserError as e:
+                self.error(str(e))
+        return ns, rest
 
     def error(self, message: str) -> NoReturn:
         sys.stderr.write(f"{PROG}: error: {message}\n")
@@ -57,30 +70,15 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def _add_config_flags(p: argparse.ArgumentParser) -> None:
+    from trulyppo import settings
     from trulyppo.config import TrainConfig
 
-    g = p.add_argument_group(
+    title = (
         "training configuration (defaults: the paper's preset; every flag can also come from "
         "the environment as TRULYPPO_<FLAG>, e.g. TRULYPPO_ACTORS=4)"
     )
-    for f in fields(TrainConfig):
-        if f.name == "surrogate_params":
-            continue
-        flag = FLAG_NAMES.get(f.name, "--" + f.name.replace("_", "-"))
-        doc = f.metadata.get("doc", "")
-        kw: dict[str, Any] = {"dest": f.name, "default": None, "help": doc}
-        if f.type == "bool":
-            kw["action"] = argparse.BooleanOptionalAction
-        elif f.type == "int":
-            kw["type"] = int
-        elif f.type == "float":
-            kw["type"] = float
-        elif f.name == "hidden":
-            kw["type"] = _int_list
-            kw["help"] = doc + " (comma-separated, e.g. 64,64)"
-        else:
-            kw["type"] = str
-        g.add_argument(flag, **kw)
+    g = p.add_argument_group(title)
+    settings.add_flags(g, TrainConfig, show_defaults=False)  # type: ignore[arg-type]
     s = p.add_argument_group("surrogate parameters (unset: the surrogate's preset value)")
     for name in SURROGATE_FLAGS:
         s.add_argument(
@@ -92,199 +90,39 @@ def _add_config_flags(p: argparse.ArgumentParser) -> None:
         )
 
 
-def _int_list(s: str) -> tuple[int, ...]:
-    try:
-        out = tuple(int(x) for x in s.split(",") if x.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}") from None
-    if not out:
-        raise argparse.ArgumentTypeError("expected at least one layer size")
-    return out
-
-
 def _add_transport_flags(p: argparse.ArgumentParser, learner: bool) -> None:
-    g = p.add_argument_group("transport (Zenoh) and cluster")
-    if learner:
-        g.add_argument(
-            "--zenoh-listen",
-            action="append",
-            default=None,
-            help="endpoint the learner listens on (default tcp/127.0.0.1:7447); repeatable",
-        )
-        g.add_argument(
-            "--ray-address",
-            default=None,
-            help="join this Ray cluster (default: start a local Ray runtime)",
-        )
-        g.add_argument(
-            "--metrics-port",
-            type=int,
-            default=9464,
-            help="Prometheus /metrics port on the learner (0 disables)",
-        )
-        g.add_argument("--metrics-host", default="127.0.0.1", help="address /metrics binds to")
-        g.add_argument(
-            "--actor-timeout",
-            type=float,
-            default=60.0,
-            help="seconds without chunks before the learner reports the actors silent",
-        )
-        g.add_argument(
-            "--max-message-mb",
-            type=float,
-            default=16.0,
-            help="largest accepted Zenoh message (MiB)",
-        )
-    g.add_argument(
-        "--zenoh-connect",
-        "--connect",
-        action="append",
-        default=None,
-        help="Zenoh endpoint (router or learner) to connect to; repeatable",
-    )
-    g.add_argument("--zenoh-config", default=None, help="a full Zenoh JSON5 config file")
-    sec = p.add_argument_group(
-        "transport security (Zenoh user/password and TLS; see docs/reliability.md)"
-    )
-    sec.add_argument(
-        "--zenoh-user",
-        default=None,
-        help="Zenoh usrpwd user name to present (default: $TRULYPPO_ZENOH_USER)",
-    )
-    sec.add_argument(
-        "--zenoh-password-file",
-        default=None,
-        metavar="FILE",
-        help="file holding the Zenoh password (default: $TRULYPPO_ZENOH_PASSWORD; never put a "
-        "password on the command line)",
-    )
-    sec.add_argument(
-        "--zenoh-tls-ca",
-        default=None,
-        metavar="PEM",
-        help="CA certificate that signed the other side's certificate (tls/ endpoints)",
-    )
-    sec.add_argument(
-        "--zenoh-tls-cert",
-        default=None,
-        metavar="PEM",
-        help="this node's TLS certificate (a listening learner; with --zenoh-mtls, clients too)",
-    )
-    sec.add_argument("--zenoh-tls-key", default=None, metavar="PEM", help="its private key")
-    sec.add_argument(
-        "--zenoh-mtls",
-        action="store_true",
-        help="mutual TLS: both sides present certificates signed by --zenoh-tls-ca",
-    )
-    if learner:
-        sec.add_argument(
-            "--zenoh-actor-user",
-            default=None,
-            help="user the Ray actors present (default: --zenoh-user; $TRULYPPO_ZENOH_ACTOR_USER)",
-        )
-        sec.add_argument(
-            "--zenoh-actor-password-file",
-            default=None,
-            metavar="FILE",
-            help="their password file (default: the learner's; $TRULYPPO_ZENOH_ACTOR_PASSWORD)",
-        )
-        sec.add_argument(
-            "--zenoh-actor-credentials",
-            default=None,
-            metavar="FILE",
-            help="one user:password line per actor slot (line i: actor-<i>), so the router's "
-            "ACL can hold each slot to its own keys (deploy/README.md)",
-        )
-        sec.add_argument(
-            "--zenoh-actor-tls-dir",
-            default=None,
-            metavar="DIR",
-            help="with --zenoh-mtls: actor-<i>.pem/.key, a certificate per actor slot "
-            "(deploy/zenoh/make-certs.sh); default: the actors present the learner's",
-        )
-        sec.add_argument(
-            "--zenoh-auth-dictionary",
-            default=None,
-            metavar="FILE",
-            help="listening learner (no router): file of user:password lines it accepts",
-        )
-        x = p.add_argument_group(
-            "external actors (`trulyppo actor` processes the learner did not start)"
-        )
-        x.add_argument(
-            "--external-actors",
-            type=int,
-            default=0,
-            help="external actors admitted at once (default 0: their chunks are refused); their "
-            "steps train but do not count toward --total-steps",
-        )
-        x.add_argument(
-            "--external-max-steps",
-            type=int,
-            default=None,
-            help="external steps per batch at most (default: one batch, actors x envs x steps)",
-        )
-        x.add_argument(
-            "--external-max-reward",
-            type=float,
-            default=1e3,
-            help="largest |reward| accepted from an external actor (checked before any statistic)",
-        )
-        x.add_argument(
-            "--external-max-obs",
-            type=float,
-            default=1e4,
-            help="largest |observation| accepted from an external actor",
-        )
-        f = p.add_argument_group("fault tolerance")
-        f.add_argument(
-            "--actor-max-restarts",
-            type=int,
-            default=3,
-            help="times a crashed or hung actor is restarted before the run goes on without it",
-        )
-        f.add_argument(
-            "--heartbeat-timeout",
-            type=float,
-            default=10.0,
-            help="seconds without a heartbeat before an actor is declared hung and restarted",
-        )
-        f.add_argument(
-            "--startup-timeout",
-            type=float,
-            default=120.0,
-            help="seconds an actor may take to report once its process runs (counted from when "
-            "it answers Ray, not from its creation: a loaded node may take long to start it)",
-        )
-        f.add_argument(
-            "--sync-wait",
-            type=float,
-            default=10.0,
-            help="sync mode: seconds a batch waits for actors that are down (restarting, hung) "
-            "after its first chunk arrived; then it trains on the live actors' chunks",
-        )
-    if learner:
-        sec.add_argument(
-            "--run-key-file",
-            default=None,
-            metavar="FILE",
-            help="the run key (hex, >= 32 bytes) that authenticates the weights (default: a new "
-            "random key, kept in RUN_DIR/run.key for standalone actors and resumes)",
-        )
-    else:
-        sec.add_argument(
-            "--run-key-file",
-            default=None,
-            metavar="FILE",
-            help="the learner's run key (its RUN_DIR/run.key): weights that do not verify under "
-            "it are refused (required)",
-        )
-        p.add_argument(
-            "--idle-timeout",
-            type=float,
-            default=300.0,
-            help="stop when no new weights came for this many seconds (0: never)",
-        )
+    """The learner's runtime flags (RuntimeOptions), or the standalone actor's."""
+    if not learner:
+        _add_actor_flags(p)
+        return
+    from trulyppo import settings
+    from trulyppo_learner.runtime_options import GROUPS, RuntimeOptions, resolve_args
+
+    settings.add_flags(p, RuntimeOptions, groups=GROUPS)
+    if isinstance(p, OneLineParser):
+        p.resolvers += [_check_run_id, resolve_args]
+
+
+def _check_run_id(ns: argparse.Namespace) -> None:
+    """A ``--run-id`` the transport would refuse is refused at once, by the same rule."""
+    from trulyppo.errors import ConfigError
+    from trulyppo.wire import ID_RULE, is_valid_id
+
+    run_id = getattr(ns, "run_id", None)
+    if run_id is not None and not is_valid_id(run_id):
+        raise ConfigError(f"run id {run_id!r} must be {ID_RULE}")
+
+
+def _add_actor_flags(p: argparse.ArgumentParser) -> None:
+    from trulyppo import settings
+    from trulyppo.actor_settings import StandaloneOptions
+
+    def resolve(ns: argparse.Namespace) -> None:
+        settings.write_back(StandaloneOptions.from_args(ns), ns)
+
+    settings.add_flags(p, StandaloneOptions)
+    if isinstance(p, OneLineParser):
+        p.resolvers.append(resolve)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -410,29 +248,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--out", type=Path, required=True, help="output PNG")
 
     a = sub.add_parser("actor", help="run one actor as a plain process that joins a learner")
-    a.add_argument("--run-id", required=True, help="run id of the learner to join")
-    a.add_argument("--actor-id", default=None, help="actor name (default: ext-<random>)")
-    a.add_argument(
-        "--env", dest="env_id", default=None, help="environment id (default: the learner's)"
-    )
-    a.add_argument("--envs", type=int, default=1, help="environments stepped by this actor")
-    a.add_argument(
-        "--env-index",
-        type=int,
-        default=None,
-        help="first global env index (default: random high index, own seeds)",
-    )
-    a.add_argument("--seed", type=int, default=0, help="base seed")
-    a.add_argument(
-        "--steps-per-env", type=int, default=None, help="chunk length (default: learner's)"
-    )
-    a.add_argument(
-        "--max-chunks", type=int, default=0, help="stop after this many chunks (0: run on)"
-    )
-    a.add_argument(
-        "--join-timeout", type=float, default=30.0, help="seconds to wait for the learner"
-    )
-    _add_transport_flags(a, learner=False)
+    _add_actor_flags(a)
     return p
 
 
@@ -442,50 +258,29 @@ def _fail(msg: str, code: int = EXIT_USAGE) -> NoReturn:
 
 
 def _default_run_id(env_id: str, surrogate: str) -> str:
+    from trulyppo.wire import id_part
+
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    base = re.sub(r"[^A-Za-z0-9_.-]", "_", f"{env_id}-{surrogate}").lstrip("_.-")[:40]
-    return f"{base or 'run'}-{stamp}-{secrets.token_hex(2)}"
+    return f"{id_part(f'{env_id}-{surrogate}', 40) or 'run'}-{stamp}-{secrets.token_hex(2)}"
 
 
 def env_var_name(field_name: str) -> str:
     """``TRULYPPO_<FLAG>`` of a config field: env_id -> TRULYPPO_ENV, actors -> TRULYPPO_ACTORS."""
-    flag = FLAG_NAMES.get(field_name, "--" + field_name.replace("_", "-"))
-    return "TRULYPPO_" + flag.lstrip("-").replace("-", "_").upper()
+    from trulyppo import settings
+    from trulyppo.config import TrainConfig
 
-
-def _from_env(f: Any, raw: str) -> Any:
-    """Parse an env var the way its flag would be parsed; a bad value is a one-line error."""
-    name = env_var_name(f.name)
-    try:
-        if f.type == "bool":
-            low = raw.strip().lower()
-            if low not in ("1", "true", "yes", "on", "0", "false", "no", "off"):
-                raise ValueError(raw)
-            return low in ("1", "true", "yes", "on")
-        if f.type == "int":
-            return int(raw)
-        if f.type == "float":
-            return float(raw)
-        if f.name == "hidden":
-            return _int_list(raw)
-        return raw
-    except (ValueError, argparse.ArgumentTypeError):
-        _fail(f"environment variable {name}={raw!r} is not a valid {f.type}")
+    return settings.spec_of(TrainConfig, field_name).env
 
 
 def config_from_args(args: argparse.Namespace) -> Any:
     """preset < YAML (--config) < TRULYPPO_* environment variables < flags."""
+    from trulyppo import settings
     from trulyppo.config import TrainConfig, build_config
 
-    overrides: dict[str, Any] = {}
-    for f in fields(TrainConfig):
-        if f.name == "surrogate_params":
-            continue
-        v = getattr(args, f.name, None)
-        if v is None and (raw := os.environ.get(env_var_name(f.name))) not in (None, ""):
-            v = _from_env(f, raw)
-        if v is not None:
-            overrides[f.name] = v
+    overrides = {
+        **settings.from_env(TrainConfig),
+        **settings.from_namespace(TrainConfig, args),
+    }
     sp: dict[str, float] = {}
     for n in SURROGATE_FLAGS:
         v = getattr(args, "sp_" + n)
@@ -503,81 +298,43 @@ def config_from_args(args: argparse.Namespace) -> Any:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from trulyppo.config import TrainConfig
-    from trulyppo.wire import ID_RULE, is_valid_id
-    from trulyppo_learner.checkpoint import load_latest
-    from trulyppo_learner.run import InProcessRuntime, StopRequested, read_run_uuid, train
+    """``trulyppo train``: the flags -> :func:`trulyppo_app.api.train` (or ``resume``)."""
+    from trulyppo import runkey
+    from trulyppo_app import api
+    from trulyppo_learner.run import StopRequested
+    from trulyppo_learner.runtime_options import runtime_options_from_args
 
-    if args.resume is not None:
-        if args.overwrite:
-            _fail("--resume continues a run, --overwrite replaces one: give only one")
-        run_dir = args.resume
-        _, st = load_latest(run_dir, read_run_uuid(run_dir))
-        cfg = TrainConfig.from_mapping({**st["config"], "hidden": tuple(st["config"]["hidden"])})
-        run_id = str(st["run_id"])
-    else:
-        cfg = config_from_args(args)
-        run_id = args.run_id or _default_run_id(cfg.env_id, cfg.surrogate)
-        run_dir = args.run_dir or Path("runs") / run_id
-    if not is_valid_id(run_id):
-        _fail(f"run id {run_id!r} must be {ID_RULE}")
-    metrics = None
-    if args.metrics_port:
-        from trulyppo_learner.metrics import LearnerMetrics
-
-        metrics = LearnerMetrics(run_id, cfg.surrogate, cfg.env_id)
-        try:
-            port = metrics.serve(args.metrics_host, args.metrics_port)
-        except OSError as e:
-            _fail(str(e), EXIT_FAILURE)
-        logging.getLogger("trulyppo").info(
-            "metrics on http://%s:%d/metrics", args.metrics_host, port
-        )
+    if args.resume is not None and args.overwrite:
+        _fail("--resume continues a run, --overwrite replaces one: give only one")
+    key = runkey.read_key_file(args.run_key_file) if args.run_key_file else None
+    common: dict[str, Any] = {
+        "runtime": runtime_options_from_args(args),
+        "progress": not args.no_progress,
+        "metrics_port": args.metrics_port,
+        "metrics_host": args.metrics_host,
+        "run_key": key,
+    }
+    run_dir = args.resume
     try:
-        if cfg.runtime == "inprocess":
-            if cfg.mode != "sync":
-                _fail("--mode async needs --runtime ray (in-process collection is sequential)")
-            runtime: Any = InProcessRuntime(cfg, run_id, metrics)
+        if args.resume is not None:
+            run = api.resume(args.resume, **common)
         else:
-            from dataclasses import replace
-
-            from trulyppo import runkey
-            from trulyppo_actor.actor import RolloutActor
-            from trulyppo_learner.distributed import DistributedRuntime
-            from trulyppo_learner.runtime_options import runtime_options_from_args
-
-            key_file = run_dir / runkey.KEY_FILE
-            if args.run_key_file:
-                key = runkey.read_key_file(args.run_key_file)
-            elif args.resume is not None and key_file.exists():
-                key = runkey.read_key_file(key_file)  # standalone actors keep working
-            else:
-                key = runkey.new_key()
-            opts = replace(runtime_options_from_args(args), run_key=key, run_key_file=key_file)
-            runtime = DistributedRuntime(cfg, run_id, RolloutActor, opts, metrics)
-        try:
-            learner = train(
-                cfg,
-                run_dir,
-                run_id,
-                runtime,
-                resume=args.resume is not None,
-                overwrite=args.overwrite,
-                progress=not args.no_progress,
-                metrics=metrics,
+            cfg = config_from_args(args)
+            run_id = args.run_id or api.default_run_id(cfg.env_id, cfg.surrogate)
+            run_dir = args.run_dir or Path("runs") / run_id
+            run = api.train(
+                cfg, run_dir=run_dir, run_id=run_id, overwrite=args.overwrite, **common
             )
-        except StopRequested as e:
-            sys.stderr.write(
-                f"{PROG}: {e}; final checkpoint and logs written; continue with "
-                f"trulyppo train --resume {run_dir}\n"
-            )
-            return 128 + e.signum
-    finally:
-        if metrics is not None:
-            metrics.close()
+    except StopRequested as e:
+        sys.stderr.write(
+            f"{PROG}: {e}; final checkpoint and logs written; continue with "
+            f"trulyppo train --resume {run_dir}\n"
+        )
+        return 128 + e.signum
+    assert run.summary is not None
     print(
-        f"run {run_id}: {learner.updates} updates, {learner.env_steps} env steps, "
-        f"last mean return {learner.recent_mean():.1f}; outputs in {run_dir}"
+        f"run {run.run_id}: {run.summary.updates} updates, {run.summary.env_steps} env steps, "
+        f"last mean return {run.summary.recent_return:.1f}; outputs in {run_dir}"
     )
     return 0
 

@@ -16,7 +16,7 @@ import sys
 from typing import Any
 
 from trulyppo import runkey, transport, wire
-from trulyppo.actor_settings import ActorSettings
+from trulyppo.actor_settings import ActorSettings, StandaloneOptions
 from trulyppo.envs import probe_env
 from trulyppo_actor.actor import ActorLoop
 
@@ -36,10 +36,7 @@ def hidden_from_state(state: dict[str, Any]) -> tuple[int, ...]:
 
 
 def run_standalone(args: argparse.Namespace) -> int:
-    connect = tuple(args.zenoh_connect or ())
-    if not connect and not args.zenoh_config:
-        sys.stderr.write("trulyppo: error: give --connect tcp/HOST:PORT or --zenoh-config FILE\n")
-        return 2
+    """``trulyppo actor``: join the learner of ``--run-id`` and collect until stopped."""
     if not getattr(args, "run_key_file", None):
         sys.stderr.write(
             "trulyppo: error: --run-key-file is required: the learner keeps its run key in "
@@ -50,57 +47,42 @@ def run_standalone(args: argparse.Namespace) -> int:
     user, password = transport.credentials(
         getattr(args, "zenoh_user", None), getattr(args, "zenoh_password_file", None)
     )
+    o = StandaloneOptions.from_args(args, run_key=key, zenoh_username=user, zenoh_password=password)
     zs = transport.ZenohSettings(
         mode="client",
         listen=(),
-        connect=connect,
-        config_file=args.zenoh_config,
-        connect_timeout_s=min(10.0, max(1.0, float(args.join_timeout))),
-        username=user,
-        password=password,
-        tls_root_ca=getattr(args, "zenoh_tls_ca", None),
-        tls_cert=getattr(args, "zenoh_tls_cert", None),
-        tls_key=getattr(args, "zenoh_tls_key", None),
-        tls_enable_mtls=bool(getattr(args, "zenoh_mtls", False)),
+        connect=o.zenoh_connect,
+        config_file=o.zenoh_config,
+        connect_timeout_s=min(10.0, max(1.0, o.join_timeout)),
+        username=o.zenoh_username,
+        password=o.zenoh_password,
+        tls_root_ca=o.zenoh_tls_root_ca,
+        tls_cert=o.zenoh_tls_cert,
+        tls_key=o.zenoh_tls_key,
+        tls_enable_mtls=o.zenoh_mtls,
     )
-    session = transport.open_session(zs)
-    try:
-        data = None
-        for _ in range(max(1, int(args.join_timeout))):
-            data = transport.fetch_latest(
-                session,
-                transport.weights_key(args.run_id),
-                1.0,
-                accept=lambda d: wire.weights_mac_ok(d, key),
-            )
-            if data is not None:
-                break
-    finally:
-        session.close()
+    data = _join(zs, o.run_id, key, o.join_timeout)
     if data is None:
         sys.stderr.write(
-            f"trulyppo: error: no learner answered for run {args.run_id!r} at "
-            f"{', '.join(connect) or args.zenoh_config} within {args.join_timeout:.0f} s "
+            f"trulyppo: error: no learner answered for run {o.run_id!r} at "
+            f"{', '.join(o.zenoh_connect) or o.zenoh_config} within {o.join_timeout:.0f} s "
             "with weights that verify under the run key\n"
         )
         return 1
-    msg = wire.decode_weights(data, run_id=args.run_id, max_bytes=zs.max_message_bytes, key=key)
-    if args.env_id is None:
-        sys.stderr.write("trulyppo: error: --env is required (the weights do not name the env)\n")
-        return 2
-    info = probe_env(args.env_id)
+    msg = wire.decode_weights(data, run_id=o.run_id, max_bytes=zs.max_message_bytes, key=key)
+    info = probe_env(o.env_id)
     first = (
-        args.env_index
-        if args.env_index is not None
+        o.env_index
+        if o.env_index is not None
         else (EXTERNAL_ENV_BASE + secrets.randbelow(1_000_000) * 64)
     )
     settings = ActorSettings(
-        run_id=args.run_id,
-        name=args.actor_id or f"ext-{secrets.token_hex(3)}",
-        env_id=args.env_id,
-        env_ids=tuple(range(first, first + args.envs)),
-        seed=args.seed,
-        steps_per_env=args.steps_per_env or 1024,
+        run_id=o.run_id,
+        name=o.actor_id or f"ext-{secrets.token_hex(3)}",
+        env_id=o.env_id,
+        env_ids=tuple(range(first, first + o.envs)),
+        seed=o.seed,
+        steps_per_env=o.steps_per_env,
         obs_dim=info.obs_dim,
         action_kind=info.action_kind,
         act_dim=info.act_dim,
@@ -111,8 +93,7 @@ def run_standalone(args: argparse.Namespace) -> int:
         zenoh=zs.to_dict(),
         run_key=key.hex(),
     )
-    idle = float(getattr(args, "idle_timeout", 0.0) or 0.0)
-    loop = ActorLoop(settings, idle_timeout=idle if idle > 0 else None)
+    loop = ActorLoop(settings, idle_timeout=o.idle_timeout if o.idle_timeout > 0 else None)
 
     def _stop(signum: int, _frame: Any) -> None:
         log.info("signal %d: stopping after this chunk", signum)
@@ -121,7 +102,7 @@ def run_standalone(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
     try:
-        result = loop.run(args.max_chunks)
+        result = loop.run(o.max_chunks)
     finally:
         loop.close()
     errors = ", ".join(f"{k} {v}" for k, v in sorted(result["env_errors"].items())) or "none"
@@ -130,3 +111,19 @@ def run_standalone(args: argparse.Namespace) -> int:
         f"last policy version {result['version']}; env errors: {errors}"
     )
     return 0
+
+
+def _join(zs: transport.ZenohSettings, run_id: str, key: bytes, timeout: float) -> bytes | None:
+    """The learner's latest weights that verify under the run key (None: none within timeout)."""
+    session = transport.open_session(zs)
+    try:
+        for _ in range(max(1, int(timeout))):
+            data = transport.fetch_latest(
+                session, transport.weights_key(run_id), 1.0,
+                accept=lambda d: wire.weights_mac_ok(d, key),
+            )  # fmt: skip
+            if data is not None:
+                return data
+    finally:
+        session.close()
+    return None

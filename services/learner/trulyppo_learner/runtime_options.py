@@ -1,92 +1,200 @@
-"""Transport and cluster settings of the learner's distributed runtime (``trulyppo train``'s
-runtime flags)."""
+"""Transport and cluster settings of the learner (``trulyppo train``'s runtime flags).
+
+Every field is a documented :func:`trulyppo.settings.setting`: its flag, its ``TRULYPPO_*``
+environment variable and its key in the ``runtime_options:`` section of the ``--config`` YAML
+are generated from it, with the precedence defaults < YAML < environment < flags. Secrets
+(passwords, the run key) come only from files or from their environment variables.
+
+Imports no Zenoh: the CLI's parser is built from this class for every command.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import argparse
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from trulyppo import transport
+from trulyppo import settings
 from trulyppo.errors import ConfigError
+from trulyppo.settings import setting
+from trulyppo.transport_defaults import DEFAULT_ENDPOINT, DEFAULT_MAX_MESSAGE_BYTES
 
-DEFAULT_LISTEN = transport.DEFAULT_ENDPOINT
+DEFAULT_LISTEN = DEFAULT_ENDPOINT
+#: the learner's Prometheus /metrics port
+DEFAULT_METRICS_PORT = 9464
+MIB = 1 << 20
+#: argument-group titles of ``trulyppo train --help``, by the ``group`` of a field
+GROUPS = {
+    "cluster": "transport (Zenoh) and cluster (each flag also TRULYPPO_<FLAG>, and a key of "
+    "the --config YAML's runtime_options: section)",
+    "security": "transport security (Zenoh user/password and TLS; see docs/reliability.md)",
+    "external": "external actors (`trulyppo actor` processes the learner did not start)",
+    "faults": "fault tolerance",
+}
+_C, _S, _X, _F = "cluster", "security", "external", "faults"
 
 
 @dataclass(frozen=True)
 class RuntimeOptions:
     """Transport and cluster settings of the learner (flags of ``trulyppo train``)."""
 
-    #: endpoints the learner listens on (peer mode) when it does not use a router
-    zenoh_listen: tuple[str, ...] = (DEFAULT_LISTEN,)
-    #: router endpoints; when set, the learner and the actors are clients of these routers
-    zenoh_connect: tuple[str, ...] = ()
-    #: a full Zenoh JSON5 config, used by the learner and handed to the actors
-    zenoh_config: str | None = None
-    #: Ray cluster to join (None: start a local runtime; "auto": the one we run in)
-    ray_address: str | None = None
-    #: seconds without chunks before the learner reports its actors silent
-    actor_timeout: float = 60.0
-    #: largest accepted message in bytes
-    max_message_bytes: int = 16 << 20
-    #: times Ray restarts a dead actor process (and the learner re-runs a failed slot)
-    actor_max_restarts: int = 3
-    #: first back-off before a crashed slot is run again; doubles per restart up to the max
-    restart_backoff: float = 1.0
-    restart_backoff_max: float = 30.0
-    #: an actor silent (no heartbeat, no chunk) this long is hung and is restarted
-    heartbeat_timeout: float = 10.0
-    #: sync: how long a batch waits for actors that are down, after its first chunk arrived
-    sync_wait: float = 10.0
-    #: an actor whose process runs (it answers a ping) must report within this long, else it
-    #: is restarted; the clock starts when the process runs, not when it was created
-    startup_timeout: float = 120.0
-    #: inbox capacity in messages, per lane (the learner's own actors, everyone else); async:
-    #: drop-oldest beyond this
-    inbox_capacity: int = 64
-    #: CPUs each actor asks Ray for (None: 1, or less when there are more actors than CPUs)
-    actor_num_cpus: float | None = None
-    #: Zenoh user/password of the learner (optional)
-    zenoh_username: str | None = None
-    zenoh_password: str | None = field(default=None, repr=False)
-    #: ... and of the Ray actors it starts (None: the learner's own; a separate user lets the
-    #: router's access control tell actors from the learner, see deploy/zenoh/acl.json5)
-    zenoh_actor_username: str | None = None
-    zenoh_actor_password: str | None = field(default=None, repr=False)
-    #: listening learner (peer mode): ``user:password`` lines it accepts
-    zenoh_auth_dictionary: str | None = None
-    #: TLS: CA of the other side; this side's certificate/key (listening, or mTLS clients)
-    zenoh_tls_root_ca: str | None = None
-    zenoh_tls_cert: str | None = None
-    zenoh_tls_key: str | None = None
-    zenoh_mtls: bool = False
-    #: per actor slot (line i = slot i) its own Zenoh (user, password); empty: all share one
-    zenoh_actor_credentials: tuple[tuple[str, str], ...] = field(default=(), repr=False)
-    #: mTLS: a directory of actor-<i>.pem / actor-<i>.key, one certificate per actor slot
-    zenoh_actor_tls_dir: str | None = None
-    #: external actors (``trulyppo actor``) admitted at once; 0: none (their chunks are refused)
-    external_actors: int = 0
-    #: per batch at most this many external steps (None: one batch's worth, batch_size)
-    external_max_steps: int | None = None
-    #: magnitude limits on an external chunk's rewards and observations, checked before any
-    #: statistic sees them (the learner's own actors are bounded by wire.DEFAULT_MAX_ABS)
-    external_max_reward: float = 1e3
-    external_max_obs: float = 1e4
-    #: the run key that authenticates the weights (trulyppo.runkey; None: a new random one)
-    run_key: bytes | None = field(default=None, repr=False)
-    #: where the learner keeps the key for standalone actors and resumes (None: nowhere)
-    run_key_file: Path | None = None
+    zenoh_listen: tuple[str, ...] = setting(
+        (DEFAULT_LISTEN,),
+        "endpoint the learner listens on (peer mode; none when --zenoh-connect names a router)",
+        group=_C,
+    )
+    zenoh_connect: tuple[str, ...] = setting(
+        (),
+        "Zenoh router endpoint to connect to; the learner and its actors become its clients",
+        aliases=("--connect",),
+        group=_C,
+    )
+    zenoh_config: str | None = setting(
+        None, "a full Zenoh JSON5 config file, used by the learner and handed to the actors",
+        metavar="FILE", group=_C,
+    )  # fmt: skip
+    ray_address: str | None = setting(
+        None, "Ray cluster to join (none: start a local Ray runtime; auto: the one we run in)",
+        group=_C,
+    )  # fmt: skip
+    metrics_host: str = setting("127.0.0.1", "address the /metrics server binds to", group=_C)
+    metrics_port: int = setting(
+        DEFAULT_METRICS_PORT, "Prometheus /metrics port on the learner (0 disables)", group=_C
+    )
+    actor_timeout: float = setting(
+        60.0, "seconds without chunks before the learner reports the actors silent", group=_C
+    )
+    max_message_bytes: int = setting(
+        DEFAULT_MAX_MESSAGE_BYTES, "largest accepted Zenoh message (flag and environment: MiB)",
+        flag="--max-message-mb", scale=MIB, unit="MiB", group=_C,
+    )  # fmt: skip
+    inbox_capacity: int = setting(
+        64, "inbox capacity in messages, per lane (own actors, external); async: drop-oldest",
+        group=_C,
+    )  # fmt: skip
+    actor_num_cpus: float | None = setting(
+        None, "CPUs each actor asks Ray for (none: 1, or less when actors outnumber CPUs)",
+        group=_C,
+    )  # fmt: skip
+    # --- security ------------------------------------------------------------------------
+    zenoh_username: str | None = setting(
+        None, "Zenoh usrpwd user name the learner presents", flag="--zenoh-user", group=_S
+    )
+    zenoh_password: str | None = setting(
+        None, "file holding the learner's Zenoh password (default: $TRULYPPO_ZENOH_PASSWORD; never "
+        "put a password on the command line)",
+        secret_file_flag="--zenoh-password-file", group=_S,
+    )  # fmt: skip
+    zenoh_actor_username: str | None = setting(
+        None, "user the Ray actors present (none: the learner's; a separate one lets the "
+        "router's ACL tell actors from the learner)", flag="--zenoh-actor-user", group=_S,
+    )  # fmt: skip
+    zenoh_actor_password: str | None = setting(
+        None, "file holding their password (default: $TRULYPPO_ZENOH_ACTOR_PASSWORD, else the "
+        "learner's)",
+        secret_file_flag="--zenoh-actor-password-file", group=_S,
+    )  # fmt: skip
+    zenoh_auth_dictionary: str | None = setting(
+        None, "listening learner (no router): file of user:password lines it accepts",
+        metavar="FILE", group=_S,
+    )  # fmt: skip
+    zenoh_tls_root_ca: str | None = setting(
+        None, "CA certificate that signed the other side's certificate (tls/ endpoints)",
+        flag="--zenoh-tls-ca", metavar="PEM", group=_S,
+    )  # fmt: skip
+    zenoh_tls_cert: str | None = setting(
+        None, "this node's TLS certificate (a listening learner; with --zenoh-mtls, clients too)",
+        metavar="PEM", group=_S,
+    )  # fmt: skip
+    zenoh_tls_key: str | None = setting(None, "its private key", metavar="PEM", group=_S)
+    zenoh_mtls: bool = setting(
+        False, "mutual TLS: both sides present certificates signed by --zenoh-tls-ca", group=_S
+    )
+    zenoh_actor_credentials: tuple[tuple[str, str], ...] = setting(
+        (), "file of one user:password line per actor slot (line i: actor-<i>), so the "
+        "router's ACL can hold each slot to its own keys (deploy/README.md)",
+        secret_file_flag="--zenoh-actor-credentials", group=_S,
+    )  # fmt: skip
+    zenoh_actor_tls_dir: str | None = setting(
+        None, "with --zenoh-mtls: actor-<i>.pem/.key, a certificate per actor slot "
+        "(deploy/zenoh/make-certs.sh; none: the actors present the learner's)",
+        metavar="DIR", group=_S,
+    )  # fmt: skip
+    run_key: bytes | None = setting(
+        None, "file holding the run key (hex, >= 32 bytes) that authenticates the weights "
+        "(none: a new random key, kept in RUN_DIR/run.key for standalone actors and resumes)",
+        secret_file_flag="--run-key-file", group=_S,
+    )  # fmt: skip
+    run_key_file: Path | None = setting(  # noqa: RUF009 (setting() is a dataclasses.field)
+        None, "where the learner keeps the run key (set by trulyppo train: RUN_DIR/run.key)",
+        derived=True,
+    )  # fmt: skip
+    # --- external actors -----------------------------------------------------------------
+    external_actors: int = setting(
+        0, "external actors admitted at once (0: their chunks are refused); their steps train "
+        "but do not count toward --total-steps", group=_X,
+    )  # fmt: skip
+    external_max_steps: int | None = setting(
+        None, "external steps per batch at most (none: one batch, actors x envs x steps)",
+        group=_X,
+    )  # fmt: skip
+    external_max_reward: float = setting(
+        1e3, "largest |reward| accepted from an external actor (checked before any statistic)",
+        group=_X,
+    )  # fmt: skip
+    external_max_obs: float = setting(
+        1e4, "largest |observation| accepted from an external actor", group=_X
+    )
+    # --- fault tolerance -----------------------------------------------------------------
+    actor_max_restarts: int = setting(
+        3, "times a crashed or hung actor is restarted before the run goes on without it",
+        group=_F,
+    )  # fmt: skip
+    restart_backoff: float = setting(
+        1.0, "seconds before a crashed slot runs again; doubles per restart", group=_F
+    )
+    restart_backoff_max: float = setting(30.0, "the longest such back-off, in seconds", group=_F)
+    heartbeat_timeout: float = setting(
+        10.0, "seconds without a heartbeat before an actor is declared hung and restarted",
+        group=_F,
+    )  # fmt: skip
+    sync_wait: float = setting(
+        10.0, "sync mode: seconds a batch waits for actors that are down (restarting, hung) "
+        "after its first chunk arrived; then it trains on the live actors' chunks", group=_F,
+    )  # fmt: skip
+    startup_timeout: float = setting(
+        120.0, "seconds an actor may take to report once its process runs (counted from when "
+        "it answers Ray, not from its creation: a loaded node may take long to start it)",
+        group=_F,
+    )  # fmt: skip
 
     def __post_init__(self) -> None:
+        # a Python caller may pass lists; frozen instances stay hashable
+        for name in ("zenoh_listen", "zenoh_connect"):
+            v = getattr(self, name)
+            if isinstance(v, str | list):
+                object.__setattr__(self, name, (v,) if isinstance(v, str) else tuple(v))
+        settings.check_types(self)
         if self.actor_max_restarts < 0:
             raise ConfigError("actor_max_restarts must be >= 0")
-        for name in ("restart_backoff", "heartbeat_timeout", "actor_timeout", "startup_timeout"):
+        positive = ("restart_backoff", "heartbeat_timeout", "actor_timeout", "startup_timeout")
+        for name in positive:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be > 0")
         if not self.restart_backoff_max >= self.restart_backoff:
             raise ConfigError("restart_backoff_max must be >= restart_backoff")
         if not self.sync_wait >= 0:
             raise ConfigError("sync_wait must be >= 0")
+        if not 0 <= self.metrics_port <= 65535:
+            raise ConfigError(f"metrics_port must be in 0..65535, got {self.metrics_port}")
+        if self.max_message_bytes < 1024:
+            raise ConfigError(f"max_message_bytes must be >= 1024, got {self.max_message_bytes}")
+        if self.inbox_capacity < 1:
+            raise ConfigError("inbox_capacity must be >= 1")
+        if self.actor_num_cpus is not None and not self.actor_num_cpus > 0:
+            raise ConfigError("actor_num_cpus must be > 0")
         if self.external_actors < 0:
             raise ConfigError("external_actors must be >= 0")
         if self.external_max_steps is not None and self.external_max_steps < 0:
@@ -94,10 +202,45 @@ class RuntimeOptions:
         if not (self.external_max_reward > 0 and self.external_max_obs > 0):
             raise ConfigError("external_max_reward and external_max_obs must be > 0")
 
+    @classmethod
+    def from_layers(
+        cls,
+        flags: Mapping[str, Any],
+        yaml_section: Any = None,
+        environ: Mapping[str, str] | None = None,
+    ) -> RuntimeOptions:
+        """defaults < YAML (the ``runtime_options:`` mapping) < environment < ``flags`` (field
+        name -> value); secrets are not among them (see :func:`runtime_options_from_args`)."""
+        values = {
+            **settings.from_yaml(cls, yaml_section, settings.RUNTIME_SECTION),
+            **settings.from_env(cls, environ),
+            **flags,
+        }
+        if values.get("zenoh_connect") and "zenoh_listen" not in values:
+            values["zenoh_listen"] = ()  # clients of a router listen nowhere themselves
+        return cls(**values)
+
+
+def resolve_args(args: argparse.Namespace, environ: Mapping[str, str] | None = None) -> None:
+    """Layer the YAML (``--config``) and the environment under the flags in ``args``, validate,
+    and write the result back into ``args`` (ConfigError for any bad value)."""
+    opts = RuntimeOptions.from_layers(
+        settings.from_namespace(RuntimeOptions, args), _yaml_section(args), environ
+    )
+    settings.write_back(opts, args)
+
+
+def _yaml_section(args: Any) -> Any:
+    path = getattr(args, "config", None)
+    return None if path is None else settings.read_yaml(path).get(settings.RUNTIME_SECTION)
+
 
 def runtime_options_from_args(args: Any) -> RuntimeOptions:
-    listen = tuple(args.zenoh_listen or (DEFAULT_LISTEN,))
-    connect = tuple(args.zenoh_connect or ())
+    """The options of parsed ``trulyppo train`` flags over the environment and the YAML (the
+    parser has layered them already; a namespace built otherwise gets the same), with the
+    secrets read from their files or environment variables."""
+    from trulyppo import transport
+
     user, password = transport.credentials(
         getattr(args, "zenoh_user", None), getattr(args, "zenoh_password_file", None)
     )
@@ -108,33 +251,15 @@ def runtime_options_from_args(args: Any) -> RuntimeOptions:
         password_env=transport.ACTOR_PASSWORD_ENV,
         flags="--zenoh-actor-user / --zenoh-actor-password-file",
     )
-    return RuntimeOptions(
-        zenoh_listen=() if connect and not args.zenoh_listen else listen,
-        zenoh_connect=connect,
-        zenoh_config=args.zenoh_config,
-        ray_address=args.ray_address,
-        actor_timeout=float(args.actor_timeout),
-        max_message_bytes=int(args.max_message_mb * (1 << 20)),
-        actor_max_restarts=int(getattr(args, "actor_max_restarts", 3)),
-        heartbeat_timeout=float(getattr(args, "heartbeat_timeout", 10.0)),
-        sync_wait=float(getattr(args, "sync_wait", 10.0)),
-        startup_timeout=float(getattr(args, "startup_timeout", 120.0)),
+    flags = settings.from_namespace(RuntimeOptions, args)
+    flags.update(
         zenoh_username=user,
         zenoh_password=password,
         zenoh_actor_username=actor_user,
         zenoh_actor_password=actor_password,
-        zenoh_auth_dictionary=getattr(args, "zenoh_auth_dictionary", None),
-        zenoh_tls_root_ca=getattr(args, "zenoh_tls_ca", None),
-        zenoh_tls_cert=getattr(args, "zenoh_tls_cert", None),
-        zenoh_tls_key=getattr(args, "zenoh_tls_key", None),
-        zenoh_mtls=bool(getattr(args, "zenoh_mtls", False)),
         zenoh_actor_credentials=_actor_credentials(getattr(args, "zenoh_actor_credentials", None)),
-        zenoh_actor_tls_dir=getattr(args, "zenoh_actor_tls_dir", None),
-        external_actors=int(getattr(args, "external_actors", 0)),
-        external_max_steps=getattr(args, "external_max_steps", None),
-        external_max_reward=float(getattr(args, "external_max_reward", 1e3)),
-        external_max_obs=float(getattr(args, "external_max_obs", 1e4)),
     )
+    return RuntimeOptions.from_layers(flags, _yaml_section(args))
 
 
 def _actor_credentials(path: str | None) -> tuple[tuple[str, str], ...]:
