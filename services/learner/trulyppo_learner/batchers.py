@@ -19,12 +19,14 @@ import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from trulyppo.chunk import Chunk
-from trulyppo_learner.metrics import LearnerMetrics
 from trulyppo_learner.runtime_options import RuntimeOptions
 from trulyppo_learner.supervisor import Slot
+
+if TYPE_CHECKING:  # the metrics module loads torch; the parts only call it
+    from trulyppo_learner.metrics import LearnerMetrics
 
 log = logging.getLogger("trulyppo.learner")
 

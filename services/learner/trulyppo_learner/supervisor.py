@@ -27,10 +27,12 @@ import re
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple, Protocol
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
-from trulyppo_learner.metrics import LearnerMetrics
 from trulyppo_learner.runtime_options import RuntimeOptions
+
+if TYPE_CHECKING:  # the metrics module loads torch; the parts only call it
+    from trulyppo_learner.metrics import LearnerMetrics
 
 log = logging.getLogger("trulyppo.learner")
 
