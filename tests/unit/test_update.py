@@ -23,6 +23,7 @@ from trulyppo.update import (
     Batch,
     FastUpdater,
     FlatAdam,
+    Updater,
     UpdateSettings,
     diagnostics,
     explained_variance,
@@ -570,3 +571,44 @@ def test_batch_cast_keeps_integer_actions() -> None:
     assert len(c) == N
     bb = make_batch(BOX).cast(np.float32)
     assert bb.actions.dtype == np.float32
+
+
+# --- the Updater interface ----------------------------------------------------------------------
+@pytest.mark.parametrize("engine", ["fast", "autograd"])
+def test_engines_implement_the_updater_interface(engine: str) -> None:
+    m = ActorCritic(BOX, seed=0, dtype=torch.float64)
+    u = make_updater(engine, m, SETTINGS)
+    assert isinstance(u, Updater)
+    # parameters(): the model's flat buffer itself, not a copy
+    p = u.parameters()
+    assert np.shares_memory(p, m.flat_numpy())
+    assert p.shape == (m.num_params,)
+    # forward(): the model's outputs
+    obs = np.random.default_rng(0).normal(size=(5, BOX.obs_dim))
+    dist, values = u.forward(obs)
+    with torch.no_grad():
+        x = torch.from_numpy(obs)
+        np.testing.assert_allclose(dist, m.dist_params(x).numpy(), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(values, m.value(x).numpy(), rtol=0, atol=1e-12)
+    # lr: get/set, and the annealing schedule sets it with the value clip
+    assert u.lr == SETTINGS.lr
+    u.lr = 1e-4
+    assert (u.lr, u.settings.lr, u.settings.value_clip) == (1e-4, 1e-4, SETTINGS.value_clip)
+    u.set_schedule(2e-4, 0.1)
+    assert (u.lr, u.settings.value_clip) == (2e-4, 0.1)
+
+
+def test_the_learning_rate_reaches_each_engines_optimiser() -> None:
+    """One step of the same gradient under lr and 2 lr: Adam's first step moves every parameter
+    by ~lr, so the change doubles (a setter that missed the optimiser would not)."""
+    for engine in ("fast", "autograd"):
+        moved = []
+        for lr in (1e-3, 2e-3):
+            m = ActorCritic(BOX, seed=0, dtype=torch.float64)
+            before = m.flat_numpy().copy()
+            u = make_updater(engine, m, UpdateSettings(epochs=1, minibatches=1, lr=5.0))
+            u.lr = lr
+            u.update(make_batch(BOX, seed=2), make_surrogate("ppo"), np.random.default_rng(0))
+            moved.append(np.abs(m.flat_numpy() - before).max())
+        assert moved[1] == pytest.approx(2 * moved[0], rel=1e-6)
+        assert moved[0] == pytest.approx(1e-3, rel=1e-3)

@@ -38,7 +38,7 @@ from trulyppo.gae import gae, normalize_advantages
 from trulyppo.normalize import RewardScaler, RunningMeanStd, normalize_obs
 from trulyppo.policy import ActorCritic, PolicySpec
 from trulyppo.surrogates import make_surrogate
-from trulyppo.update import Batch, UpdateSettings, UpdateStats, make_updater
+from trulyppo.update import Batch, Updater, UpdateSettings, UpdateStats, make_updater
 
 #: actor ids of the actors a learner starts itself: Ray slots (``actor-<i>.<token>``) and
 #: in-process collectors (``inproc-<i>``), i below the configured number of actors
@@ -91,7 +91,8 @@ class Learner:
             ent_coef=cfg.ent_coef,
             value_clip=cfg.value_clip,
         )
-        self.updater = make_updater(cfg.engine, self.model, self.settings)
+        #: the update engine, used only through the Updater interface (optimiser state included)
+        self.updater: Updater = make_updater(cfg.engine, self.model, self.settings)
         self.surrogate = make_surrogate(cfg.surrogate, **cfg.surrogate_params)
         self.obs_rms = RunningMeanStd((self.spec.obs_dim,))
         self.reward_scaler = RewardScaler(cfg.gamma, reset=cfg.reset_reward_return)
