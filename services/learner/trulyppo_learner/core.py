@@ -143,6 +143,38 @@ class Learner:
             clip = self.cfg.value_clip * (frac if self.cfg.anneal_clip else 1.0)
             self.updater.set_schedule(lr, clip)
 
+    def _advantages(self, c: Chunk, all_valid: bool, own: bool) -> tuple[np.ndarray, np.ndarray]:
+        """(advantages, returns) [T, V] of one chunk: reward scaling, then GAE
+        (docs/algorithm.md "The update", 2 and 3); invalid steps cut both."""
+        cfg = self.cfg
+        if cfg.bootstrap_truncation:
+            term_c, trunc_c = c.terminated, c.truncated
+        else:  # the authors' code: a time limit ends the return like a termination
+            term_c, trunc_c = c.terminated | c.truncated, np.zeros_like(c.truncated)
+        rewards = c.rewards
+        if cfg.normalize_reward:
+            rewards = self.reward_scaler.scale(
+                c.rewards,
+                term_c | trunc_c,
+                c.env_ids,
+                update=own,
+                valid=None if all_valid else c.valid,
+            )
+        final_values = np.zeros((c.num_steps, c.num_envs))
+        final_values.reshape(-1)[c.final_index] = c.final_values
+        # an invalid step ends its (discarded) episode: no value flows back across it
+        terminated = term_c if all_valid else (term_c | ~c.valid)
+        return gae(
+            rewards,
+            c.values,
+            terminated,
+            trunc_c,
+            final_values,
+            c.bootstrap_values,
+            cfg.gamma,
+            cfg.gae_lambda,
+        )
+
     def make_batch(self, chunks: Sequence[Chunk]) -> tuple[Batch, list[tuple[int, float, int]]]:
         """Chunks -> one flat Batch, plus the finished episodes as (env_steps, return, length)."""
         cfg = self.cfg
@@ -161,33 +193,9 @@ class Learner:
                     self.reward_scaler.forget(int(e))
             norm = self.norm_history[c.policy_version]
             obs = normalize_obs(c.obs, norm) if cfg.normalize_obs else c.obs
-            if cfg.bootstrap_truncation:
-                term_c, trunc_c = c.terminated, c.truncated
-            else:  # the authors' code: a time limit ends the return like a termination
-                term_c, trunc_c = c.terminated | c.truncated, np.zeros_like(c.truncated)
-            dones = term_c | trunc_c
             all_valid = bool(c.valid.all())
             own = self.is_managed(c.actor_id)
-            if not cfg.normalize_reward:
-                rewards = c.rewards
-            else:
-                rewards = self.reward_scaler.scale(
-                    c.rewards, dones, c.env_ids, update=own, valid=None if all_valid else c.valid
-                )
-            final_values = np.zeros((T, V))
-            final_values.reshape(-1)[c.final_index] = c.final_values
-            # an invalid step ends its (discarded) episode: no value flows back across it
-            terminated = term_c if all_valid else (term_c | ~c.valid)
-            adv, ret = gae(
-                rewards,
-                c.values,
-                terminated,
-                trunc_c,
-                final_values,
-                c.bootstrap_values,
-                cfg.gamma,
-                cfg.gae_lambda,
-            )
+            adv, ret = self._advantages(c, all_valid, own)
             keep = None if all_valid else c.valid.reshape(-1)
 
             def take(a: np.ndarray, keep: np.ndarray | None = keep) -> np.ndarray:
@@ -241,11 +249,7 @@ class Learner:
         if stats is not None:
             self.surrogate.after_update(stats.kl_mean)
         if self.cfg.normalize_obs:
-            for c in chunks:
-                if not self.is_managed(c.actor_id):
-                    continue  # untrusted observations never move the normaliser
-                flat = c.obs.reshape(-1, self.spec.obs_dim)
-                self.obs_rms.update(flat if c.valid.all() else flat[c.valid.reshape(-1)])
+            self._fold_observations(chunks)
         self.version += 1
         self.norm_history[self.version] = self.obs_rms.state()
         for v in [v for v in self.norm_history if v < self.version - self.cfg.max_policy_lag - 1]:
@@ -282,6 +286,14 @@ class Learner:
         if stats is None:
             stats = _skipped_stats()
         return UpdateResult(stats, rec, episodes, lags, env_errors)
+
+    def _fold_observations(self, chunks: Sequence[Chunk]) -> None:
+        """The batch's valid raw observations of the learner's own actors into the normaliser
+        that ships with the next version (untrusted observations never move it)."""
+        for c in chunks:
+            if self.is_managed(c.actor_id):
+                flat = c.obs.reshape(-1, self.spec.obs_dim)
+                self.obs_rms.update(flat if c.valid.all() else flat[c.valid.reshape(-1)])
 
     # --- checkpoint state --------------------------------------------------------------------
     def state(self) -> dict[str, Any]:
