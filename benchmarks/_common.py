@@ -19,7 +19,6 @@ import itertools  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import platform  # noqa: E402
-import socket  # noqa: E402
 import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -29,6 +28,9 @@ from collections.abc import Callable, Iterator, Sequence  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any, TypeVar  # noqa: E402
+
+from trulyppo.ports import free_port  # noqa: E402  (one helper for every layer; C.free_port)
+from trulyppo_learner.jsonl import read_records  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 BENCH_DIR = Path(__file__).resolve().parent
@@ -213,12 +215,6 @@ def log(msg: str) -> None:
 # --------------------------------------------------------------------------------------------
 # processes
 # --------------------------------------------------------------------------------------------
-def free_port(host: str = "127.0.0.1") -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
-
-
 def proc_status_kb(pid: int, keys: Sequence[str] = ("VmRSS", "VmHWM")) -> dict[str, int]:
     """Fields of /proc/<pid>/status in kB ({} once the process is gone)."""
     out: dict[str, int] = {}
@@ -371,16 +367,8 @@ def tail(path: Path, n: int = 3000) -> str:
 # trulyppo train runs: steady state from updates.jsonl
 # --------------------------------------------------------------------------------------------
 def read_updates(run_dir: Path) -> list[dict[str, Any]]:
-    path = run_dir / "updates.jsonl"
-    if not path.exists():
-        return []
-    out = []
-    for line in path.read_text().splitlines():
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            break
-    return out
+    """updates.jsonl of a run (none yet: []), by trulyppo_learner.jsonl's rule."""
+    return read_records(run_dir / "updates.jsonl", missing_ok=True)
 
 
 def steady_state(

@@ -43,6 +43,7 @@ from trulyppo import measures
 from trulyppo.config import ConfigError, TrainConfig, build_config
 from trulyppo.errors import UserError
 from trulyppo.surrogates import PARAM_KEYWORDS
+from trulyppo_learner.jsonl import read_records
 
 RUNS_DIR = "runs"
 RUN_SPEC_FILE = "grid-run.yaml"
@@ -231,23 +232,11 @@ def _has_checkpoint(path: Path) -> bool:
 
 def last_env_steps(path: Path) -> int:
     """env_steps of a run's last complete update record (0 if none)."""
-    f = path / "updates.jsonl"
-    if not f.is_file():
-        return 0
     try:
-        with open(f, "rb") as fh:
-            fh.seek(0, os.SEEK_END)
-            size = fh.tell()
-            fh.seek(max(0, size - 8192))
-            tail = fh.read().decode("utf-8", "replace").splitlines()
+        records = read_records(path / "updates.jsonl", missing_ok=True)
     except OSError:
         return 0
-    for line in reversed(tail):
-        try:
-            return int(json.loads(line)["env_steps"])
-        except (ValueError, KeyError, TypeError):
-            continue
-    return 0
+    return int(records[-1]["env_steps"]) if records else 0
 
 
 def train_command(plan: RunPlan, python: str = sys.executable) -> list[str]:
@@ -465,17 +454,9 @@ class RunResult:
 
 
 def _read_jsonl(path: Path) -> list[dict[str, Any]]:
-    if not path.is_file():
-        return []
-    out = []
-    for line in path.read_text().splitlines():
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            break  # a torn last line of a run still being written
-        if isinstance(rec, dict):
-            out.append(rec)
-    return out
+    """The records of a run's log, none when it does not exist (trulyppo_learner.jsonl's rule:
+    a torn last line of a run still being written is skipped)."""
+    return read_records(path, missing_ok=True)
 
 
 def load_results(out: Path) -> list[RunResult]:

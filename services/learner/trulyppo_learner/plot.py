@@ -17,7 +17,6 @@ one) on the KL panel, dashed in the surrogate's colour.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -29,6 +28,7 @@ import numpy as np
 import yaml
 
 from trulyppo.errors import InputError
+from trulyppo_learner.jsonl import read_records
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # after matplotlib.use: the backend must be chosen first
@@ -84,22 +84,9 @@ class PlotInfo:
 
 
 def _read_jsonl(path: Path) -> list[dict[str, Any]]:
-    """Lines of a jsonl file; a truncated LAST line (a run still being written) is skipped."""
-    lines = path.read_text(encoding="utf-8").splitlines()
-    out: list[dict[str, Any]] = []
-    for i, line in enumerate(lines):
-        if not line.strip():
-            continue
-        try:
-            obj = json.loads(line)
-        except json.JSONDecodeError as e:
-            if i == len(lines) - 1:
-                break
-            raise InputError(f"{path}:{i + 1}: not valid JSON: {e}") from e
-        if not isinstance(obj, dict):
-            raise InputError(f"{path}:{i + 1}: expected a JSON object, got {type(obj).__name__}")
-        out.append(obj)
-    return out
+    """The records of a JSONL log (trulyppo_learner.jsonl: a torn last line, as a run still
+    being written has, is skipped; a bad line before it is an InputError naming file:line)."""
+    return read_records(path)
 
 
 def _column(rows: Sequence[dict[str, Any]], key: str) -> np.ndarray:
