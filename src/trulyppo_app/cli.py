@@ -60,8 +60,8 @@ class OneLineParser(argparse.ArgumentParser):
         for resolve in self.resolvers:
             try:
                 resolve(ns)
-            except UserError as e:
-                self.error(str(e))
+            except UserError as e:  # one line, as main() reports them (a YAML error has more)
+                self.error(str(e).splitlines()[0] if str(e) else type(e).__name__)
         return ns, rest
 
     def error(self, message: str) -> NoReturn:
@@ -162,6 +162,14 @@ def build_parser() -> argparse.ArgumentParser:
         "directory is refused",
     )
     t.add_argument("--no-progress", action="store_true", help="plain log lines, no progress bar")
+    t.add_argument(
+        "--tensorboard",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="also write TensorBoard event files to DIR (scalars named after the updates.jsonl "
+        "fields, step = env steps; needs pip install 'trulyppo[tensorboard]')",
+    )
     _add_config_flags(t)
     _add_transport_flags(t, learner=True)
 
@@ -169,6 +177,14 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--run-dir", type=Path, required=True, help="run directory with checkpoints")
     e.add_argument("--episodes", type=int, default=10, help="episodes to run")
     e.add_argument("--seed", type=int, default=10_000, help="seed of the evaluation env")
+    e.add_argument(
+        "--video",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="record every episode as an MP4 in DIR (headless MuJoCo rendering, EGL by "
+        "default; needs pip install 'trulyppo[video]')",
+    )
 
     c = sub.add_parser(
         "compare",
@@ -323,7 +339,12 @@ def cmd_train(args: argparse.Namespace) -> int:
             run_id = args.run_id or api.default_run_id(cfg.env_id, cfg.surrogate)
             run_dir = args.run_dir or Path("runs") / run_id
             run = api.train(
-                cfg, run_dir=run_dir, run_id=run_id, overwrite=args.overwrite, **common
+                cfg,
+                run_dir=run_dir,
+                run_id=run_id,
+                overwrite=args.overwrite,
+                tensorboard=args.tensorboard,
+                **common,
             )
     except StopRequested as e:
         sys.stderr.write(
@@ -340,15 +361,21 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from trulyppo_learner.evaluate import evaluate
-
     if args.episodes <= 0:
         _fail("--episodes must be > 0")
-    res = evaluate(args.run_dir, args.episodes, args.seed)
+    if args.video is not None:
+        from trulyppo_learner.video import use_headless_gl
+
+        use_headless_gl()  # before anything loads MuJoCo's OpenGL
+    from trulyppo_learner.evaluate import evaluate
+
+    res = evaluate(args.run_dir, args.episodes, args.seed, video_dir=args.video)
     print(
         f"{res.env_id}: return {res.mean:.2f} +- {res.std:.2f} over {len(res.returns)} "
         f"episodes (policy version {res.policy_version}, deterministic)"
     )
+    for path in res.videos:
+        print(f"video: {path}")
     return 0
 
 

@@ -162,6 +162,7 @@ def test_defaults_yaml_env_flags_in_that_order(
         ([], {}, "runtime_options: {bogus: 1}", "unknown runtime_options keys ['bogus']"),
         ([], {}, "runtime_options: {zenoh_password: x}", "zenoh_password is a secret"),
         ([], {}, "runtime_options: [1]", "runtime_options must be a mapping"),
+        ([], {}, "runtime_options: {a: [1", "is not valid YAML"),
         (["--run-id", "a/b"], {}, None, "run id 'a/b' must be 1-64 characters"),
     ],
 )
