@@ -216,6 +216,7 @@ def train(
     metrics_host: str = "127.0.0.1",
     run_key: bytes | None = None,
     on_update: UpdateHook | None = None,
+    tensorboard: str | Path | None = None,
 ) -> Run:
     """Train ``cfg`` to ``cfg.total_steps`` env steps; the finished run.
 
@@ -224,14 +225,15 @@ def train(
     loopback Zenoh peer) or ``"inprocess"`` (collectors in this process; same results as the
     sync distributed mode). ``run_dir`` defaults to ``runs/<run_id>``; a directory that already
     holds a run is refused unless ``overwrite``. ``metrics_port`` > 0 serves Prometheus
-    /metrics on ``metrics_host`` while the run lasts. SIGTERM and Ctrl-C stop the run cleanly
-    (``trulyppo_learner.run.StopRequested``, after the final checkpoint); :func:`resume`
+    /metrics on ``metrics_host`` while the run lasts; ``tensorboard`` also writes TensorBoard
+    event files to that directory (the ``tensorboard`` extra). SIGTERM and Ctrl-C stop the run
+    cleanly (``trulyppo_learner.run.StopRequested``, after the final checkpoint); :func:`resume`
     continues it.
     """
     run_id = run_id or default_run_id(cfg.env_id, cfg.surrogate)
     path = Path(run_dir) if run_dir is not None else Path("runs") / run_id
     return _run(cfg, run_id, path, runtime, False, overwrite, progress, metrics_port,
-                metrics_host, run_key, on_update)  # fmt: skip
+                metrics_host, run_key, on_update, tensorboard)  # fmt: skip
 
 
 def resume(
@@ -243,13 +245,14 @@ def resume(
     metrics_host: str = "127.0.0.1",
     run_key: bytes | None = None,
     on_update: UpdateHook | None = None,
+    tensorboard: str | Path | None = None,
 ) -> Run:
     """Continue a stopped or killed run from its latest checkpoint, with its own config (and
     its run key, so standalone actors keep working)."""
     path = Path(run_dir)
     _, st = checkpoint.load_latest(path, read_run_uuid(path))
     return _run(_config_of(st), str(st["run_id"]), path, runtime, True, False, progress,
-                metrics_port, metrics_host, run_key, on_update)  # fmt: skip
+                metrics_port, metrics_host, run_key, on_update, tensorboard)  # fmt: skip
 
 
 def _run(
@@ -264,6 +267,7 @@ def _run(
     metrics_host: str,
     run_key: bytes | None,
     on_update: UpdateHook | None,
+    tensorboard: str | Path | None = None,
 ) -> Run:
     if not is_valid_id(run_id):
         raise ConfigError(f"run id {run_id!r} must be {ID_RULE}")
@@ -279,10 +283,12 @@ def _run(
         except OSError as e:  # the port is taken or the address is not this machine's
             raise MetricsServeError(str(e)) from e
         log.info("metrics on http://%s:%d/metrics", metrics_host, port)
+    tb_dir = None if tensorboard is None else Path(tensorboard)
     try:
         rt = _runtime(cfg, run_id, run_dir, options, resuming, run_key, metrics)
         learner = _train_loop(cfg, run_dir, run_id, rt, resume=resuming, overwrite=overwrite,
-                              progress=progress, on_update=on_update, metrics=metrics)  # fmt: skip
+                              progress=progress, on_update=on_update, metrics=metrics,
+                              tensorboard=tb_dir)  # fmt: skip
     finally:
         if metrics is not None:
             metrics.close()

@@ -1,4 +1,4 @@
-"""The learner's Prometheus metrics. Every name below is a public contract (see docs/metrics.md).
+"""The learner's Prometheus metrics. Every name is a public contract (see docs/metrics.md).
 
 One :class:`LearnerMetrics` per learner process. Each instance owns its own
 :class:`~prometheus_client.CollectorRegistry` (so tests, or several learners in one process, never
@@ -14,332 +14,146 @@ as a histogram-type family whose bucket counts are recomputed from that update's
 replaced, not accumulated, at every update. Query them without ``rate()``, e.g.
 ``histogram_quantile(0.99, sum by (le) (trulyppo_ratio_bucket))``. Every other histogram is an
 ordinary cumulative Prometheus histogram.
+
+The names, buckets and reasons live in :mod:`trulyppo_learner.metric_names` and are re-exported
+here (``trulyppo_learner.metrics.RATIO_MAX`` etc.); the custom collectors in
+:mod:`trulyppo_learner.metric_collectors`.
 """
 
 from __future__ import annotations
 
 import errno
 import math
-import socket
 import threading
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
-from prometheus_client.core import HistogramMetricFamily, Metric
-from prometheus_client.utils import floatToGoString
 
-from trulyppo import __version__, wire
+from trulyppo import __version__
 from trulyppo.errors import ConfigError
-
-# ---------------------------------------------------------------------------------------------
-# Label names
-# ---------------------------------------------------------------------------------------------
-LABEL_RUN_ID = "run_id"
-LABEL_SURROGATE = "surrogate"
-LABEL_ENV_ID = "env_id"
-LABEL_REASON = "reason"
-LABEL_VERSION = "version"
-BASE_LABELS: tuple[str, str, str] = (LABEL_RUN_ID, LABEL_SURROGATE, LABEL_ENV_ID)
-
-# ---------------------------------------------------------------------------------------------
-# Gauges (value at the last update / last event)
-# ---------------------------------------------------------------------------------------------
-RATIO_MAX = "trulyppo_ratio_max"
-RATIO_MIN = "trulyppo_ratio_min"
-RATIO_MEAN = "trulyppo_ratio_mean"
-CLIP_FRACTION = "trulyppo_clip_fraction"
-KL_MEAN = "trulyppo_kl_mean"
-KL_MAX = "trulyppo_kl_max"
-TRUST_REGION_FRACTION = "trulyppo_trust_region_fraction"
-NOT_IMPROVED_FRACTION = "trulyppo_not_improved_fraction"
-POLICY_ENTROPY = "trulyppo_policy_entropy"
-EXPLAINED_VARIANCE = "trulyppo_explained_variance"
-POLICY_LOSS = "trulyppo_policy_loss"
-VALUE_LOSS = "trulyppo_value_loss"
-PENALTY_BETA = "trulyppo_penalty_beta"
-POLICY_VERSION = "trulyppo_policy_version"
-EPISODE_RETURN_MEAN = "trulyppo_episode_return_mean"
-ACTORS_ALIVE = "trulyppo_actors_alive"
-ENV_STEPS_PER_SECOND = "trulyppo_env_steps_per_second"
-LAST_UPDATE_TIMESTAMP = "trulyppo_last_update_timestamp_seconds"
-ACTOR_LAST_CHUNK_TIMESTAMP = "trulyppo_actor_last_chunk_timestamp_seconds"
-SECONDS_SINCE_LAST_CHUNK = "trulyppo_seconds_since_last_chunk"
-SURROGATE_MASK_FRACTION = "trulyppo_surrogate_mask_fraction"
-TRANSPORT_DEGRADED = "trulyppo_transport_degraded"
-EVAL_RETURN = "trulyppo_eval_return"
-INFO = "trulyppo_info"
-
-# ---------------------------------------------------------------------------------------------
-# Counters: the exposed sample names end in ``_total``; prometheus_client is given the name
-# without the suffix (it appends it).
-# ---------------------------------------------------------------------------------------------
-ENV_STEPS_TOTAL = "trulyppo_env_steps_total"
-UPDATES_TOTAL = "trulyppo_updates_total"
-EPISODES_TOTAL = "trulyppo_episodes_total"
-CHUNKS_TOTAL = "trulyppo_trajectory_chunks_total"
-CHUNKS_REJECTED_TOTAL = "trulyppo_trajectory_chunks_rejected_total"
-CHUNKS_STALE_TOTAL = "trulyppo_trajectory_chunks_stale_total"
-CHUNKS_DROPPED_TOTAL = "trulyppo_trajectory_chunks_dropped_total"
-WEIGHTS_PUBLISHED_TOTAL = "trulyppo_weights_published_total"
-ACTOR_RESTARTS_TOTAL = "trulyppo_actor_restarts_total"
-ENV_ERRORS_TOTAL = "trulyppo_env_errors_total"
-ACTORS_LEFT_OUT_TOTAL = "trulyppo_actors_left_out_total"
-ACTOR_TIMEOUTS_TOTAL = "trulyppo_actor_timeouts_total"
-EVAL_EPISODES_TOTAL = "trulyppo_eval_episodes_total"
-
-# ---------------------------------------------------------------------------------------------
-# Histograms
-# ---------------------------------------------------------------------------------------------
-#: distribution over the last update's samples (replaced every update)
-RATIO_HIST = "trulyppo_ratio"
-KL_HIST = "trulyppo_kl"
-#: cumulative
-EPISODE_RETURN_HIST = "trulyppo_episode_return"
-UPDATE_DURATION = "trulyppo_update_duration_seconds"
-COLLECT_DURATION = "trulyppo_collect_duration_seconds"
-POLICY_LAG = "trulyppo_policy_lag"
-
-GAUGES: tuple[str, ...] = (
-    RATIO_MAX,
-    RATIO_MIN,
-    RATIO_MEAN,
-    CLIP_FRACTION,
-    KL_MEAN,
-    KL_MAX,
-    TRUST_REGION_FRACTION,
-    NOT_IMPROVED_FRACTION,
-    POLICY_ENTROPY,
-    EXPLAINED_VARIANCE,
-    POLICY_LOSS,
-    VALUE_LOSS,
-    PENALTY_BETA,
-    POLICY_VERSION,
-    EPISODE_RETURN_MEAN,
-    ACTORS_ALIVE,
-    ENV_STEPS_PER_SECOND,
-    LAST_UPDATE_TIMESTAMP,
+from trulyppo.ports import free_port as free_port  # re-exported: tests import it from here
+from trulyppo_learner.metric_collectors import (
+    _BulkHistogram,
+    _LastUpdateHistograms,
+    _ReasonCounter,
+)
+from trulyppo_learner.metric_names import *  # noqa: F403  (this module re-exports the contract)
+from trulyppo_learner.metric_names import (
     ACTOR_LAST_CHUNK_TIMESTAMP,
+    ACTOR_RESTARTS_TOTAL,
+    ACTOR_TIMEOUTS_TOTAL,
+    ACTORS_ALIVE,
+    ACTORS_LEFT_OUT_TOTAL,
+    BASE_LABELS,
+    CHUNKS_DROPPED_TOTAL,
+    CHUNKS_REJECTED_TOTAL,
+    CHUNKS_STALE_TOTAL,
+    CHUNKS_TOTAL,
+    CLIP_FRACTION,
+    COLLECT_DURATION,
+    DEFAULT_PORT,
+    DURATION_BUCKETS,
+    ENV_ERROR_REASONS,
+    ENV_ERRORS_TOTAL,
+    ENV_STEPS_PER_SECOND,
+    ENV_STEPS_TOTAL,
+    EPISODE_RETURN_BUCKETS,
+    EPISODE_RETURN_HIST,
+    EPISODE_RETURN_MEAN,
+    EPISODES_TOTAL,
+    EVAL_EPISODES_TOTAL,
+    EVAL_RETURN,
+    EXPLAINED_VARIANCE,
+    INFO,
+    KL_MAX,
+    KL_MEAN,
+    LABEL_REASON,
+    LABEL_VERSION,
+    LAST_UPDATE_TIMESTAMP,
+    NOT_IMPROVED_FRACTION,
+    PENALTY_BETA,
+    POLICY_ENTROPY,
+    POLICY_LAG,
+    POLICY_LAG_BUCKETS,
+    POLICY_LOSS,
+    POLICY_VERSION,
+    RATIO_MAX,
+    RATIO_MEAN,
+    RATIO_MIN,
+    REJECTION_REASONS,
     SECONDS_SINCE_LAST_CHUNK,
     SURROGATE_MASK_FRACTION,
     TRANSPORT_DEGRADED,
-    EVAL_RETURN,
-    INFO,
-)
-COUNTERS: tuple[str, ...] = (
-    ENV_STEPS_TOTAL,
-    UPDATES_TOTAL,
-    EPISODES_TOTAL,
-    CHUNKS_TOTAL,
-    CHUNKS_REJECTED_TOTAL,
-    CHUNKS_STALE_TOTAL,
-    CHUNKS_DROPPED_TOTAL,
-    WEIGHTS_PUBLISHED_TOTAL,
-    ACTOR_RESTARTS_TOTAL,
-    ENV_ERRORS_TOTAL,
-    ACTORS_LEFT_OUT_TOTAL,
-    ACTOR_TIMEOUTS_TOTAL,
-    EVAL_EPISODES_TOTAL,
-)
-HISTOGRAMS: tuple[str, ...] = (
-    RATIO_HIST,
-    KL_HIST,
-    EPISODE_RETURN_HIST,
+    TRUST_REGION_FRACTION,
     UPDATE_DURATION,
-    COLLECT_DURATION,
-    POLICY_LAG,
+    UPDATES_TOTAL,
+    VALUE_LOSS,
+    WEIGHTS_PUBLISHED_TOTAL,
 )
-#: name -> Prometheus type, for every contract name (counters by their exposed ``_total`` name)
-METRIC_TYPES: dict[str, str] = {
-    **dict.fromkeys(GAUGES, "gauge"),
-    **dict.fromkeys(COUNTERS, "counter"),
-    **dict.fromkeys(HISTOGRAMS, "histogram"),
-}
-
-# ---------------------------------------------------------------------------------------------
-# Buckets (upper bounds; +Inf is implicit)
-# ---------------------------------------------------------------------------------------------
-#: shows the clip range 1 +- 0.2 (0.8, 1.2), PPO-0.6's 1 +- 0.6 (0.4, 1.6), and the blow-ups
-#: (the paper: ppo's max ratio exceeds 4 on every task)
-RATIO_BUCKETS: tuple[float, ...] = (
-    0.1, 0.25, 0.4, 0.5, 0.6, 0.8, 0.9, 0.95, 1.0, 1.05, 1.1, 1.2, 1.4, 1.5, 1.6, 2.0, 4.0, 8.0,
-    16.0,
-)  # fmt: skip
-#: shows every delta of docs/algorithm.md (0.025, 0.03, 0.035, 0.05) and ppo-penalty's target band
-#: (0.01 / 1.5 ~ 0.0067, 0.01 * 1.5 = 0.015)
-KL_BUCKETS: tuple[float, ...] = (
-    0.0001, 0.001, 0.005, 0.0067, 0.01, 0.015, 0.02, 0.025, 0.03, 0.035, 0.05, 0.1, 0.2, 0.5,
-    1.0, 5.0,
-)  # fmt: skip
-#: MuJoCo / classic-control returns: Pendulum (-1600..-100), Reacher (-5 threshold), Swimmer
-#: (90), Hopper / Walker2d / HalfCheetah (3000), Humanoid (5000)
-EPISODE_RETURN_BUCKETS: tuple[float, ...] = (
-    -2000.0, -1000.0, -500.0, -200.0, -100.0, -50.0, -20.0, -10.0, -5.0, -2.0, 0.0, 10.0, 50.0,
-    90.0, 100.0, 200.0, 500.0, 1000.0, 2000.0, 3000.0, 4000.0, 5000.0, 6000.0, 8000.0, 10000.0,
-)  # fmt: skip
-DURATION_BUCKETS: tuple[float, ...] = (
-    0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0, 600.0,
-)  # fmt: skip
-#: learner version minus the behaviour policy's version, in versions
-POLICY_LAG_BUCKETS: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0, 4.0, 8.0, 16.0)
-
-#: reasons pre-initialised at 0 so every series exists from the first scrape
-#: the wire decoder's bounded set of rejection reasons (trulyppo.wire.REASONS)
-REJECTION_REASONS: tuple[str, ...] = tuple(sorted(wire.REASONS))
-#: the actors' bounded set of env-error reasons (the keys of a chunk's ``env_errors``,
-#: trulyppo.wire.ENV_ERROR_REASONS)
-ENV_ERROR_REASONS: tuple[str, ...] = tuple(wire.ENV_ERROR_REASONS)
-#: at most this many distinct reasons per metric; further ones are counted as ``other``
-MAX_REASONS = 32
-OTHER_REASON = "other"
-
-#: the learner's default metrics port (the CLI's ``--metrics-port``; 0 there means disabled)
-DEFAULT_PORT = 9464
+from trulyppo_learner.records import UpdateRecord
 
 
-def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that is free on ``host`` right now (for tests; racy by nature)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
+def _opt_float(v: Any) -> float | None:
+    return None if v is None else float(v)
 
 
-def _cumulative_buckets(
-    values: np.ndarray, bounds: Sequence[float]
-) -> tuple[list[tuple[str, float]], float]:
-    """Cumulative ``le`` counts of ``values`` (NaN ignored; +inf only in +Inf) and their sum."""
-    v = np.asarray(values, dtype=np.float64).ravel()
-    v = v[~np.isnan(v)]
-    v.sort()
-    le = np.searchsorted(v, np.asarray(bounds, dtype=np.float64), side="right")
-    buckets = [(floatToGoString(b), float(c)) for b, c in zip(bounds, le, strict=True)]
-    buckets.append(("+Inf", float(v.size)))
-    total = float(v.sum()) if v.size else 0.0
-    return buckets, total
+@dataclass(frozen=True)
+class UpdateGauges:
+    """What one update sets on the per-update gauges; None leaves a gauge unchanged. The field
+    names are the updates.jsonl keys."""
 
+    ratio_max: float | None = None
+    ratio_min: float | None = None
+    ratio_mean: float | None = None
+    clip_fraction: float | None = None
+    kl_max: float | None = None
+    kl_mean: float | None = None
+    trust_region_fraction: float | None = None
+    not_improved_fraction: float | None = None
+    entropy: float | None = None
+    explained_variance: float | None = None
+    policy_loss: float | None = None
+    value_loss: float | None = None
+    beta: float | None = None
+    policy_version: float | None = None
+    mask_fraction: float | None = None
+    sps: float | None = None
+    episode_return_mean: float | None = None
 
-class _LastUpdateHistograms:
-    """Custom collector: ``trulyppo_ratio`` and ``trulyppo_kl`` over the LAST update's samples.
-
-    Each :meth:`update` replaces the distributions (a snapshot, not a cumulative histogram). The
-    snapshot is swapped in with one attribute assignment, so a concurrent scrape sees either the
-    old or the new distribution, never a mix.
-    """
-
-    _SPECS: tuple[tuple[str, str, tuple[float, ...]], ...] = (
-        (
-            RATIO_HIST,
-            "Likelihood ratio r_t = pi_new/pi_old over the samples of the last update "
-            "(final parameters, whole batch). Replaced every update, not cumulative.",
-            RATIO_BUCKETS,
-        ),
-        (
-            KL_HIST,
-            "Per-state KL(pi_old || pi_new) over the samples of the last update "
-            "(final parameters, whole batch). Replaced every update, not cumulative.",
-            KL_BUCKETS,
-        ),
-    )
-
-    def __init__(self, label_values: Sequence[str]) -> None:
-        self._label_values = list(label_values)
-        empty = np.zeros(0)
-        self._snapshot: dict[str, tuple[list[tuple[str, float]], float]] = {
-            name: _cumulative_buckets(empty, bounds) for name, _, bounds in self._SPECS
-        }
-
-    def update(self, ratio: np.ndarray, kl: np.ndarray) -> None:
-        self._snapshot = {
-            RATIO_HIST: _cumulative_buckets(ratio, RATIO_BUCKETS),
-            KL_HIST: _cumulative_buckets(kl, KL_BUCKETS),
-        }
-
-    def describe(self) -> Iterable[Metric]:
-        for name, doc, _ in self._SPECS:
-            yield HistogramMetricFamily(name, doc, labels=BASE_LABELS)
-
-    def collect(self) -> Iterable[Metric]:
-        snapshot = self._snapshot
-        for name, doc, _ in self._SPECS:
-            buckets, total = snapshot[name]
-            family = HistogramMetricFamily(name, doc, labels=BASE_LABELS)
-            family.add_metric(self._label_values, buckets, total)
-            yield family
-
-
-class _BulkHistogram:
-    """Custom collector: a cumulative histogram that takes a whole array per call (numpy).
-
-    ``Histogram.observe`` is one Python call per value; the policy lags arrive as an array every
-    update, so they are counted with one ``searchsorted`` instead.
-    """
-
-    def __init__(self, name: str, doc: str, bounds: Sequence[float], label_values: Sequence[str]):
-        if any(b < 0 for b in bounds):
-            raise ValueError("bulk histogram bounds must be >= 0 (it exposes _sum)")
-        self._name = name
-        self._doc = doc
-        self._bounds = np.asarray(bounds, dtype=np.float64)
-        self._label_values = list(label_values)
-        self._counts = np.zeros(len(bounds) + 1, dtype=np.int64)  # per bucket, not cumulative
-        self._sum = 0.0
-        self._lock = threading.Lock()
-
-    def observe_many(self, values: np.ndarray) -> None:
-        v = np.asarray(values, dtype=np.float64).ravel()
-        v = v[~np.isnan(v)]
-        if v.size == 0:
-            return
-        idx = np.searchsorted(self._bounds, v, side="left")  # first bound >= v ("le")
-        add = np.bincount(idx, minlength=self._counts.size)
-        with self._lock:
-            self._counts += add
-            self._sum += float(v.sum())
-
-    def describe(self) -> Iterable[Metric]:
-        yield HistogramMetricFamily(self._name, self._doc, labels=BASE_LABELS)
-
-    def collect(self) -> Iterable[Metric]:
-        with self._lock:
-            cum = np.cumsum(self._counts)
-            total = self._sum
-        buckets = [
-            (floatToGoString(b), float(c)) for b, c in zip(self._bounds, cum[:-1], strict=True)
-        ]
-        buckets.append(("+Inf", float(cum[-1])))
-        family = HistogramMetricFamily(self._name, self._doc, labels=BASE_LABELS)
-        family.add_metric(self._label_values, buckets, total)
-        yield family
-
-
-class _ReasonCounter:
-    """A counter with a bounded ``reason`` label on top of the base labels."""
-
-    def __init__(self, counter: Counter, base: Sequence[str], known: Sequence[str]) -> None:
-        self._counter = counter
-        self._base = tuple(base)
-        self._children: dict[str, Any] = {}
-        self._lock = threading.Lock()
-        for reason in (*known, OTHER_REASON):
-            self._child(reason)
-
-    def _child(self, reason: str) -> Any:
-        child = self._children.get(reason)
-        if child is not None:
-            return child
-        with self._lock:
-            child = self._children.get(reason)
-            if child is None:
-                if len(self._children) >= MAX_REASONS:
-                    return self._children[OTHER_REASON]
-                child = self._counter.labels(*self._base, reason)
-                self._children[reason] = child
-            return child
-
-    def inc(self, reason: str, n: float = 1) -> None:
-        self._child(str(reason) or OTHER_REASON).inc(n)
+    @classmethod
+    def of(cls, record: UpdateRecord | Mapping[str, Any]) -> UpdateGauges:
+        if not isinstance(record, UpdateRecord):
+            # an updates.jsonl line as a dict (the documented Python API, external tooling)
+            return cls(**{f.name: _opt_float(record.get(f.name)) for f in fields(cls)})
+        run = cls(
+            beta=_opt_float(record.beta),
+            policy_version=float(record.policy_version),
+            sps=float(record.sps),
+            episode_return_mean=float(record.episode_return_mean),
+        )
+        if record.skipped:  # no statistics: those gauges keep the last update's values
+            return run
+        s = record.stats
+        return replace(
+            run,
+            ratio_max=s.ratio_max,
+            ratio_min=s.ratio_min,
+            ratio_mean=s.ratio_mean,
+            clip_fraction=s.clip_fraction,
+            kl_max=s.kl_max,
+            kl_mean=s.kl_mean,
+            trust_region_fraction=s.trust_region_fraction,
+            not_improved_fraction=s.not_improved_fraction,
+            entropy=s.entropy,
+            explained_variance=s.explained_variance,
+            policy_loss=s.policy_loss,
+            value_loss=s.value_loss,
+            mask_fraction=s.mask_fraction,
+        )
 
 
 class LearnerMetrics:
@@ -361,169 +175,179 @@ class LearnerMetrics:
         self._server: Any = None
         self._thread: threading.Thread | None = None
         self._port: int | None = None
-        base = (run_id, surrogate, env_id)
-        reg = self.registry
+        self._base = (run_id, surrogate, env_id)
+        self._make_gauges()
+        self._make_counters(rejection_reasons, env_error_reasons)
+        self._make_histograms()
 
-        def gauge(name: str, doc: str, initial: float = math.nan) -> Any:
-            child = Gauge(name, doc, BASE_LABELS, registry=reg).labels(*base)
-            child.set(initial)
-            return child
+    def _gauge(self, name: str, doc: str, initial: float = math.nan) -> Any:
+        child = Gauge(name, doc, BASE_LABELS, registry=self.registry).labels(*self._base)
+        child.set(initial)
+        return child
 
-        def counter(name: str, doc: str) -> Any:
-            assert name.endswith("_total")
-            return Counter(name[: -len("_total")], doc, BASE_LABELS, registry=reg).labels(*base)
+    def _counter(self, name: str, doc: str) -> Any:
+        assert name.endswith("_total")
+        family = Counter(name[: -len("_total")], doc, BASE_LABELS, registry=self.registry)
+        return family.labels(*self._base)
 
-        def histogram(name: str, doc: str, buckets: Sequence[float]) -> Any:
-            return Histogram(name, doc, BASE_LABELS, buckets=buckets, registry=reg).labels(*base)
+    def _histogram(self, name: str, doc: str, buckets: Sequence[float]) -> Any:
+        family = Histogram(name, doc, BASE_LABELS, buckets=buckets, registry=self.registry)
+        return family.labels(*self._base)
 
+    # one declaration per metric: long but flat, the contract read top to bottom
+    def _make_gauges(self) -> None:
         # --- per-update diagnostics (docs/algorithm.md "Diagnostics"): NaN until the first update
-        self._g_ratio_max = gauge(
+        self._g_ratio_max = self._gauge(
             RATIO_MAX, "Max of r_t over the last update's batch (final params)."
         )
-        self._g_ratio_min = gauge(
+        self._g_ratio_min = self._gauge(
             RATIO_MIN, "Min of r_t over the last update's batch (final params)."
         )
-        self._g_ratio_mean = gauge(
+        self._g_ratio_mean = self._gauge(
             RATIO_MEAN, "Mean of r_t over the last update's batch (final params)."
         )
-        self._g_clip = gauge(
+        self._g_clip = self._gauge(
             CLIP_FRACTION,
             "Share of the last update's samples with |r_t - 1| >= 0.2 (any surrogate).",
         )
-        self._g_kl_mean = gauge(KL_MEAN, "Mean per-state KL(pi_old||pi_new) of the last update.")
-        self._g_kl_max = gauge(KL_MAX, "Max per-state KL(pi_old||pi_new) of the last update.")
-        self._g_tr = gauge(
+        self._g_kl_mean = self._gauge(
+            KL_MEAN, "Mean per-state KL(pi_old||pi_new) of the last update."
+        )
+        self._g_kl_max = self._gauge(KL_MAX, "Max per-state KL(pi_old||pi_new) of the last update.")
+        self._g_tr = self._gauge(
             TRUST_REGION_FRACTION, "Share of the last update's samples with kl_t >= delta."
         )
-        self._g_not_improved = gauge(
+        self._g_not_improved = self._gauge(
             NOT_IMPROVED_FRACTION,
             "Share of the last update's samples with r_t*A_t < A_t and the constraint violated.",
         )
-        self._g_entropy = gauge(
+        self._g_entropy = self._gauge(
             POLICY_ENTROPY, "Mean entropy of pi_new over the last update (nats)."
         )
-        self._g_ev = gauge(EXPLAINED_VARIANCE, "Explained variance of the value function.")
-        self._g_policy_loss = gauge(POLICY_LOSS, "Policy loss -mean(L_t) of the last update.")
-        self._g_value_loss = gauge(VALUE_LOSS, "Clipped value loss of the last update.")
-        self._g_beta = gauge(PENALTY_BETA, "ppo-penalty's adaptive KL coefficient (NaN otherwise).")
-        self._g_version = gauge(POLICY_VERSION, "Policy version after the last update.")
-        self._g_mask = gauge(
+        self._g_ev = self._gauge(EXPLAINED_VARIANCE, "Explained variance of the value function.")
+        self._g_policy_loss = self._gauge(POLICY_LOSS, "Policy loss -mean(L_t) of the last update.")
+        self._g_value_loss = self._gauge(VALUE_LOSS, "Clipped value loss of the last update.")
+        self._g_beta = self._gauge(
+            PENALTY_BETA, "ppo-penalty's adaptive KL coefficient (NaN otherwise)."
+        )
+        self._g_version = self._gauge(POLICY_VERSION, "Policy version after the last update.")
+        self._g_mask = self._gauge(
             SURROGATE_MASK_FRACTION,
             "Share of the last update's samples in the surrogate's clipped/triggered branch.",
         )
-        self._g_sps = gauge(
+        self._g_sps = self._gauge(
             ENV_STEPS_PER_SECOND, "Environment steps per second at the last update."
         )
-        self._g_return_mean = gauge(
+        self._g_return_mean = self._gauge(
             EPISODE_RETURN_MEAN,
             "Mean return of the recently finished episodes (undiscounted, raw).",
         )
         # --- liveness: initialised to the creation time so a learner that never finishes an
         # update still trips the "stuck" alert
-        self._g_last_update = gauge(
+        self._g_last_update = self._gauge(
             LAST_UPDATE_TIMESTAMP, "Unix time of the last finished update.", time.time()
         )
-        self._g_oldest_chunk = gauge(
+        self._g_oldest_chunk = self._gauge(
             ACTOR_LAST_CHUNK_TIMESTAMP,
             "Oldest last-chunk Unix time over the live actors (the most silent actor).",
         )
-        self._g_since_chunk = gauge(
+        self._g_since_chunk = self._gauge(
             SECONDS_SINCE_LAST_CHUNK,
             "Seconds since the most silent live actor last delivered a chunk.",
         )
-        self._g_actors_alive = gauge(ACTORS_ALIVE, "Actors currently alive.", 0.0)
-        self._g_degraded = gauge(
+        self._g_actors_alive = self._gauge(ACTORS_ALIVE, "Actors currently alive.", 0.0)
+        self._g_degraded = self._gauge(
             TRANSPORT_DEGRADED, "1 while the trajectory/weights transport is degraded, else 0.", 0.0
         )
-        self._g_eval_return = gauge(
+        self._g_eval_return = self._gauge(
             EVAL_RETURN,
             "Mean return of the last deterministic evaluation (--eval-every; raw reward).",
         )
         info = Gauge(
-            INFO, "Constant 1; identifies the run.", (*BASE_LABELS, LABEL_VERSION), registry=reg
+            INFO,
+            "Constant 1; identifies the run.",
+            (*BASE_LABELS, LABEL_VERSION),
+            registry=self.registry,
         )
-        info.labels(*base, __version__).set(1)
+        info.labels(*self._base, __version__).set(1)
 
+    def _make_counters(
+        self, rejection_reasons: Sequence[str], env_error_reasons: Sequence[str]
+    ) -> None:
         # --- counters
-        self._c_env_steps = counter(ENV_STEPS_TOTAL, "Environment steps consumed by the learner.")
-        self._c_updates = counter(UPDATES_TOTAL, "Policy updates finished.")
-        self._c_episodes = counter(EPISODES_TOTAL, "Episodes finished.")
-        self._c_chunks = counter(CHUNKS_TOTAL, "Trajectory chunks accepted by the learner.")
+        self._c_env_steps = self._counter(
+            ENV_STEPS_TOTAL, "Environment steps consumed by the learner."
+        )
+        self._c_updates = self._counter(UPDATES_TOTAL, "Policy updates finished.")
+        self._c_episodes = self._counter(EPISODES_TOTAL, "Episodes finished.")
+        self._c_chunks = self._counter(CHUNKS_TOTAL, "Trajectory chunks accepted by the learner.")
         self._c_rejected = _ReasonCounter(
             Counter(
                 CHUNKS_REJECTED_TOTAL[: -len("_total")],
                 "Trajectory chunks rejected, by reason.",
                 (*BASE_LABELS, LABEL_REASON),
-                registry=reg,
+                registry=self.registry,
             ),
-            base,
+            self._base,
             rejection_reasons,
         )
-        self._c_stale = counter(CHUNKS_STALE_TOTAL, "Chunks discarded as too old (policy lag).")
-        self._c_dropped = counter(
+        self._c_stale = self._counter(
+            CHUNKS_STALE_TOTAL,
+            "Valid chunks not trained on: older than the batch's policy version (sync) or "
+            "beyond --max-policy-lag (async), a second chunk of one version from one actor "
+            "slot, or sent by an incarnation declared hung or dead.",
+        )
+        self._c_dropped = self._counter(
             CHUNKS_DROPPED_TOTAL, "Chunks dropped from a full queue (drop-oldest)."
         )
-        self._c_weights = counter(WEIGHTS_PUBLISHED_TOTAL, "Weight snapshots published to actors.")
-        self._c_restarts = counter(ACTOR_RESTARTS_TOTAL, "Actors restarted after a failure.")
+        self._c_weights = self._counter(
+            WEIGHTS_PUBLISHED_TOTAL, "Weight snapshots published to actors."
+        )
+        self._c_restarts = self._counter(ACTOR_RESTARTS_TOTAL, "Actors restarted after a failure.")
         self._c_env_errors = _ReasonCounter(
             Counter(
                 ENV_ERRORS_TOTAL[: -len("_total")],
                 "Environment errors reported by actors, by reason.",
                 (*BASE_LABELS, LABEL_REASON),
-                registry=reg,
+                registry=self.registry,
             ),
-            base,
+            self._base,
             env_error_reasons,
         )
-        self._c_left_out = counter(
+        self._c_left_out = self._counter(
             ACTORS_LEFT_OUT_TOTAL, "Actors left out of a sync update (did not deliver in time)."
         )
-        self._c_timeouts = counter(ACTOR_TIMEOUTS_TOTAL, "Actor calls that timed out.")
-        self._c_eval_episodes = counter(
+        self._c_timeouts = self._counter(
+            ACTOR_TIMEOUTS_TOTAL,
+            "Silent periods: --actor-timeout seconds in which the learner waited and no "
+            "trajectory chunk arrived from any actor.",
+        )
+        self._c_eval_episodes = self._counter(
             EVAL_EPISODES_TOTAL, "Deterministic evaluation episodes finished."
         )
 
+    def _make_histograms(self) -> None:
         # --- histograms
-        self._h_return = histogram(
+        self._h_return = self._histogram(
             EPISODE_RETURN_HIST,
             "Returns of finished episodes (raw reward).",
             EPISODE_RETURN_BUCKETS,
         )
-        self._h_update = histogram(
+        self._h_update = self._histogram(
             UPDATE_DURATION, "Wall time of one update's optimisation phase.", DURATION_BUCKETS
         )
-        self._h_collect = histogram(
+        self._h_collect = self._histogram(
             COLLECT_DURATION, "Wall time spent gathering one update's batch.", DURATION_BUCKETS
         )
         self._h_lag = _BulkHistogram(
             POLICY_LAG,
             "Policy lag (learner version - behaviour version) of the chunks of each update.",
             POLICY_LAG_BUCKETS,
-            base,
+            self._base,
         )
-        reg.register(self._h_lag)
-        self._last_update_hists = _LastUpdateHistograms(base)
-        reg.register(self._last_update_hists)
-
-        # updates.jsonl key -> gauge; NaN in episode_return_mean leaves the gauge unchanged
-        self._record_gauges: tuple[tuple[str, Any], ...] = (
-            ("ratio_max", self._g_ratio_max),
-            ("ratio_min", self._g_ratio_min),
-            ("ratio_mean", self._g_ratio_mean),
-            ("clip_fraction", self._g_clip),
-            ("kl_max", self._g_kl_max),
-            ("kl_mean", self._g_kl_mean),
-            ("trust_region_fraction", self._g_tr),
-            ("not_improved_fraction", self._g_not_improved),
-            ("entropy", self._g_entropy),
-            ("explained_variance", self._g_ev),
-            ("policy_loss", self._g_policy_loss),
-            ("value_loss", self._g_value_loss),
-            ("beta", self._g_beta),
-            ("policy_version", self._g_version),
-            ("mask_fraction", self._g_mask),
-            ("sps", self._g_sps),
-        )
+        self.registry.register(self._h_lag)
+        self._last_update_hists = _LastUpdateHistograms(self._base)
+        self.registry.register(self._last_update_hists)
 
     # ----------------------------------------------------------------------------- HTTP server
     @property
@@ -575,7 +399,7 @@ class LearnerMetrics:
     # ----------------------------------------------------------------------------- per update
     def observe_update(
         self,
-        record: Mapping[str, float],
+        record: UpdateRecord | Mapping[str, Any],
         ratio: np.ndarray,
         kl: np.ndarray,
         update_seconds: float,
@@ -584,24 +408,55 @@ class LearnerMetrics:
     ) -> None:
         """Record one finished update.
 
-        ``record`` is the update's ``updates.jsonl`` line; ``ratio`` / ``kl`` are the per-sample
-        ``r_t`` / ``kl_t`` of the whole batch under the final parameters (they replace the
-        ``trulyppo_ratio`` / ``trulyppo_kl`` distributions); ``policy_lags`` has one entry per
-        chunk (or sample) of the batch and is added to the cumulative policy-lag histogram.
+        ``record`` is the update's :class:`UpdateRecord` (or its updates.jsonl line as a
+        mapping, missing keys leaving their gauge unchanged); ``ratio`` / ``kl`` are the
+        per-sample ``r_t`` / ``kl_t`` of the whole batch under the final parameters (they
+        replace the ``trulyppo_ratio`` / ``trulyppo_kl`` distributions); ``policy_lags`` has one
+        entry per chunk (or sample) of the batch and is added to the cumulative policy-lag
+        histogram.
         """
-        for key, child in self._record_gauges:
-            value = record.get(key)
+        g = UpdateGauges.of(record)
+        for child, value in (
+            (self._g_ratio_max, g.ratio_max),
+            (self._g_ratio_min, g.ratio_min),
+            (self._g_ratio_mean, g.ratio_mean),
+            (self._g_clip, g.clip_fraction),
+            (self._g_kl_max, g.kl_max),
+            (self._g_kl_mean, g.kl_mean),
+            (self._g_tr, g.trust_region_fraction),
+            (self._g_not_improved, g.not_improved_fraction),
+            (self._g_entropy, g.entropy),
+            (self._g_ev, g.explained_variance),
+            (self._g_policy_loss, g.policy_loss),
+            (self._g_value_loss, g.value_loss),
+            (self._g_beta, g.beta),
+            (self._g_version, g.policy_version),
+            (self._g_mask, g.mask_fraction),
+            (self._g_sps, g.sps),
+        ):
             if value is not None:
-                child.set(float(value))
-        ret = record.get("episode_return_mean")
-        if ret is not None and not math.isnan(float(ret)):
-            self._g_return_mean.set(float(ret))
+                child.set(value)
+        # no finished episode: the record holds NaN and the gauge keeps the last mean
+        if g.episode_return_mean is not None and not math.isnan(g.episode_return_mean):
+            self._g_return_mean.set(g.episode_return_mean)
         self._last_update_hists.update(ratio, kl)
         self._h_update.observe(float(update_seconds))
         self._h_collect.observe(float(collect_seconds))
         self._h_lag.observe_many(policy_lags)
         self._c_updates.inc()
         self._g_last_update.set(time.time())
+
+    def observe_record(self, record: UpdateRecord) -> None:
+        """Everything one update tells the metrics: env errors, env steps, the finished
+        episodes are the caller's (:class:`~trulyppo_learner.runlog.PrometheusLogger`)."""
+        self.observe_update(
+            record,
+            record.stats.ratio,
+            record.stats.kl,
+            record.update_seconds,
+            record.collect_seconds,
+            record.policy_lags,
+        )
 
     def observe_episodes(self, returns: Sequence[float]) -> None:
         """Finished episodes' returns (cumulative histogram + episode counter)."""

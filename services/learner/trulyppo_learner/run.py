@@ -24,12 +24,11 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import shutil
 import signal
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any, Protocol
 
@@ -39,15 +38,24 @@ from trulyppo.config import TrainConfig
 from trulyppo.errors import UserError
 from trulyppo.rollout import Collector
 from trulyppo_learner import checkpoint
-from trulyppo_learner.core import Learner, policy_spec
-from trulyppo_learner.evaluate import Episode, PolicyEvaluator, eval_seed
+from trulyppo_learner.core import Learner, UpdateResult, policy_spec
+from trulyppo_learner.evaluate import PolicyEvaluator, eval_seed
+from trulyppo_learner.jsonl import read_jsonl
 from trulyppo_learner.metrics import LearnerMetrics
+from trulyppo_learner.records import EpisodeRecord, EvalRecord, UpdateRecord
+from trulyppo_learner.runlog import (
+    EPISODES_FILE,
+    EVALS_FILE,
+    UPDATES_FILE,
+    JsonlLogger,
+    PrometheusLogger,
+    RunLogger,
+    RunLoggers,
+    TensorBoardLogger,
+)
 
 log = logging.getLogger("trulyppo.learner")
 
-UPDATES_FILE = "updates.jsonl"
-EPISODES_FILE = "episodes.jsonl"
-EVALS_FILE = "evals.jsonl"
 CONFIG_FILE = "config.yaml"
 #: ``{"run_id", "run_uuid"}``: which run owns the directory (and its checkpoints)
 RUN_FILE = "run.json"
@@ -162,54 +170,6 @@ class InProcessRuntime:
     def close(self) -> None:
         for c in self.collectors:
             c.close()
-
-
-def _clean(v: Any) -> Any:
-    """JSON has no NaN/Inf: write null."""
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return v
-
-
-class RunLog:
-    """Appends to updates.jsonl, episodes.jsonl and evals.jsonl, flushed per update (a crash
-    loses nothing)."""
-
-    def __init__(self, run_dir: Path, append: bool = False):
-        mode = "a" if append else "w"
-        self.updates: IO[str] = open(run_dir / UPDATES_FILE, mode)  # noqa: SIM115
-        self.episodes: IO[str] = open(run_dir / EPISODES_FILE, mode)  # noqa: SIM115
-        self.evals: IO[str] = open(run_dir / EVALS_FILE, mode)  # noqa: SIM115
-
-    def write_evals(self, update: int, env_steps: int, episodes: Sequence[Episode]) -> None:
-        for e in episodes:
-            self.evals.write(
-                json.dumps(
-                    {"update": update, "env_steps": env_steps, "return": e.ret, "length": e.length}
-                )
-                + "\n"
-            )
-        self.evals.flush()
-
-    def write(self, rec: dict[str, Any], episodes: Sequence[tuple[int, float, int]]) -> None:
-        for steps, ret, length in episodes:
-            self.episodes.write(
-                json.dumps({"env_steps": steps, "return": ret, "length": length}) + "\n"
-            )
-        self.episodes.flush()
-        self.updates.write(json.dumps({k: _clean(v) for k, v in rec.items()}) + "\n")
-        self.updates.flush()
-
-    def sync(self) -> None:
-        """fsync both logs (before a checkpoint: the checkpoint must not outlive them)."""
-        for f in (self.evals, self.episodes, self.updates):
-            f.flush()
-            os.fsync(f.fileno())
-
-    def close(self) -> None:
-        self.updates.close()
-        self.episodes.close()
-        self.evals.close()
 
 
 class Progress:
@@ -339,34 +299,20 @@ def train(
     progress: bool = True,
     on_update: Hook | None = None,
     metrics: LearnerMetrics | None = None,
+    tensorboard: Path | None = None,
 ) -> Learner:
     """Run until ``cfg.total_steps`` env steps; returns the learner (final state).
 
     A fresh run refuses a directory that already holds a run (``RunDirError``) unless
     ``overwrite``; ``resume`` continues the run of the directory from its own newest checkpoint.
+    The records go to the run directory's JSONL logs, to ``metrics`` when given and to
+    TensorBoard event files in ``tensorboard`` when given (:mod:`trulyppo_learner.runlog`).
     """
+    if tensorboard is not None:
+        TensorBoardLogger.require()  # before the run directory is touched
     learner = Learner(cfg, run_id)
-    if not resume:
-        prepare_run_dir(run_dir, overwrite)
-    if resume:
-        path, st = checkpoint.load_latest(run_dir, read_run_uuid(run_dir))
-        learner.load_state(st)
-        _quarantine_newer(run_dir, path)
-        _truncate_logs(run_dir, learner.updates, learner.env_steps)
-        log.info(
-            "resumed from %s at update %d (%d env steps, policy version %d)",
-            path.name,
-            learner.updates,
-            learner.env_steps,
-            learner.version,
-        )
-    else:
-        cfg.to_yaml(run_dir / CONFIG_FILE)
-        checkpoint.write_atomic(
-            run_dir / RUN_FILE,
-            (json.dumps({"run_id": run_id, "run_uuid": learner.run_uuid}) + "\n").encode(),
-        )
-    runlog = RunLog(run_dir, append=resume)
+    _open_run_dir(cfg, run_dir, run_id, learner, resume, overwrite)
+    runlog = _loggers(run_dir, resume, metrics, tensorboard, learner.env_steps)
     evaluator = (
         PolicyEvaluator(cfg.env_id, learner.spec, cfg.clip_actions) if cfg.eval_every else None
     )
@@ -399,53 +345,29 @@ def train(
                 break
             collect_seconds = time.perf_counter() - t0
             res = learner.train_on(chunks)
-            rec, episodes = res.record, res.episodes
             weights = learner.weights_message()
             runtime.publish(weights)
-            eval_seconds = 0.0
-            if evaluator is not None and learner.updates % cfg.eval_every == 0:
-                t_eval = time.perf_counter()
-                evals = evaluator.run(
-                    weights.state,
-                    weights.obs_norm,
-                    cfg.eval_episodes,
-                    eval_seed(cfg.seed, learner.updates, cfg.eval_episodes),
-                )
-                eval_seconds = time.perf_counter() - t_eval
-                runlog.write_evals(learner.updates, learner.env_steps, evals)
-                rec["eval_return"] = sum(e.ret for e in evals) / len(evals)
-                if metrics is not None:
-                    metrics.observe_eval([e.ret for e in evals])
-            rec["eval_seconds"] = eval_seconds
+            eval_return, eval_seconds = _evaluate(evaluator, cfg, learner, weights, runlog)
             now = time.perf_counter()
             steps = sum(c.env_steps for c in chunks)
-            rec["wall_time"] = now - t_start
-            rec["sps"] = steps / max(now - t_prev, 1e-9)
-            rec["collect_seconds"] = collect_seconds
-            # sync: actors whose chunk this batch went without; restarts so far (this process)
-            rec["actors_left_out"] = int(getattr(runtime, "left_out", 0))
-            rec["actor_restarts"] = int(getattr(runtime, "restarts", 0))
+            rec = UpdateRecord.from_update(
+                res,
+                eval_return=eval_return,
+                eval_seconds=eval_seconds,
+                wall_time=now - t_start,
+                sps=steps / max(now - t_prev, 1e-9),
+                collect_seconds=collect_seconds,
+                # sync: actors whose chunk this batch went without; restarts so far (this process)
+                actors_left_out=int(getattr(runtime, "left_out", 0)),
+                actor_restarts=int(getattr(runtime, "restarts", 0)),
+                batch_env_steps=steps,
+            )
             t_prev = now
-            runlog.write(rec, episodes)
-            if metrics is not None:
-                for reason, n in res.env_errors.items():
-                    metrics.env_errors(reason, n)
-                metrics.add_env_steps(steps)
-                metrics.observe_episodes([r for _, r, _ in episodes])
-                metrics.observe_update(
-                    rec,
-                    res.stats.ratio,
-                    res.stats.kl,
-                    rec["update_seconds"],
-                    collect_seconds,
-                    res.lags,
-                )
-            if on_update is not None:
-                on_update(learner, {**rec, "_stats": res.stats, "_episodes": episodes})
+            _log_update(runlog, rec, res, learner, on_update)
             if cfg.checkpoint_every and learner.updates % cfg.checkpoint_every == 0:
                 runlog.sync()
                 checkpoint.save(run_dir, learner.updates, learner.state(), cfg.keep_checkpoints)
-            bar.update(learner.env_steps, rec["sps"], rec["episode_return_mean"])
+            bar.update(learner.env_steps, rec.sps, rec.episode_return_mean)
         # the end, or a stop between updates: the learner holds the last complete update
         runlog.sync()
         checkpoint.save(run_dir, learner.updates, learner.state(), cfg.keep_checkpoints)
@@ -461,6 +383,84 @@ def train(
         assert stop.signum is not None
         raise StopRequested(stop.signum, learner.updates)
     return learner
+
+
+def _open_run_dir(
+    cfg: TrainConfig, run_dir: Path, run_id: str, learner: Learner, resume: bool, overwrite: bool
+) -> None:
+    """A fresh run's directory, or the resumed run's state with its logs cut back to it."""
+    if not resume:
+        prepare_run_dir(run_dir, overwrite)
+        cfg.to_yaml(run_dir / CONFIG_FILE)
+        checkpoint.write_atomic(
+            run_dir / RUN_FILE,
+            (json.dumps({"run_id": run_id, "run_uuid": learner.run_uuid}) + "\n").encode(),
+        )
+        return
+    path, st = checkpoint.load_latest(run_dir, read_run_uuid(run_dir))
+    learner.load_state(st)
+    _quarantine_newer(run_dir, path)
+    _truncate_logs(run_dir, learner.updates, learner.env_steps)
+    log.info(
+        "resumed from %s at update %d (%d env steps, policy version %d)",
+        path.name,
+        learner.updates,
+        learner.env_steps,
+        learner.version,
+    )
+
+
+def _loggers(
+    run_dir: Path,
+    resume: bool,
+    metrics: LearnerMetrics | None,
+    tensorboard: Path | None,
+    env_steps: int,
+) -> RunLoggers:
+    """The run's loggers: JSONL always, then Prometheus and TensorBoard when asked for."""
+    extra: list[RunLogger] = []
+    if tensorboard is not None:
+        extra.append(TensorBoardLogger(tensorboard, start_step=env_steps if resume else 0))
+    try:
+        jsonl = JsonlLogger(run_dir, append=resume)
+    except BaseException:
+        for lg in extra:
+            lg.close()
+        raise
+    prometheus = [PrometheusLogger(metrics)] if metrics is not None else []
+    return RunLoggers([jsonl, *prometheus, *extra])
+
+
+def _evaluate(
+    evaluator: PolicyEvaluator | None,
+    cfg: TrainConfig,
+    learner: Learner,
+    weights: WeightsMessage,
+    runlog: RunLogger,
+) -> tuple[float | None, float]:
+    """The paper's evaluation after this update when it is due: (mean return or None, its
+    wall time)."""
+    if evaluator is None or learner.updates % cfg.eval_every != 0:
+        return None, 0.0
+    t_eval = time.perf_counter()
+    seed = eval_seed(cfg.seed, learner.updates, cfg.eval_episodes)
+    episodes = evaluator.run(weights.state, weights.obs_norm, cfg.eval_episodes, seed)
+    seconds = time.perf_counter() - t_eval
+    u, steps = learner.updates, learner.env_steps
+    runlog.log_evals([EvalRecord(u, steps, e.ret, e.length) for e in episodes])
+    return sum(e.ret for e in episodes) / len(episodes), seconds
+
+
+def _log_update(
+    runlog: RunLogger,
+    rec: UpdateRecord,
+    res: UpdateResult,
+    learner: Learner,
+    on_update: Hook | None,
+) -> None:
+    runlog.log_update(rec, [EpisodeRecord(*e) for e in res.episodes])
+    if on_update is not None:
+        on_update(learner, {**rec.to_json(), "_stats": res.stats, "_episodes": res.episodes})
 
 
 def _quarantine_newer(run_dir: Path, used: Path) -> None:
@@ -496,22 +496,18 @@ def _truncate_logs(run_dir: Path, updates: int, env_steps: int) -> None:
 
 def _cut_jsonl(path: Path, keep: Callable[[dict[str, Any]], bool]) -> list[dict[str, Any]]:
     """Keep the leading records of a JSONL log for which ``keep`` holds (stopping at the first
-    that does not, or at a torn line); rewrite the file with them; return them."""
+    that does not); rewrite the file with their lines; return them. A torn last line (the
+    killed writer's) is dropped; a bad line before it is an error (trulyppo_learner.jsonl)."""
+    read = read_jsonl(path, missing_ok=True)
+    if read.torn:
+        log.warning("%s: dropped a torn last line (written when the run was killed)", path.name)
     if not path.exists():
         return []
-    lines: list[str] = []
-    recs: list[dict[str, Any]] = []
-    for line in path.read_text().splitlines():
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            break  # a torn last line from the crash
-        if not isinstance(rec, dict) or not keep(rec):
-            break
-        lines.append(line)
-        recs.append(rec)
-    _rewrite(path, lines)
-    return recs
+    n = 0
+    while n < len(read.records) and keep(read.records[n]):
+        n += 1
+    _rewrite(path, read.lines[:n])
+    return read.records[:n]
 
 
 def _rewrite(path: Path, lines: list[str]) -> None:
