@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Sets up everything the test suite needs on a fresh machine, from this repo's own files:
-# a virtualenv in .venv with trulyppo and its test extras, and the prometheus/promtool binaries
-# in .venv/bin (a real Prometheus server for the scrape tests). Idempotent; safe to run again.
+# a virtualenv in .venv with trulyppo and its test extras, the prometheus/promtool binaries
+# in .venv/bin (a real Prometheus server for the scrape tests) and, on Debian, the EGL/Mesa
+# packages MuJoCo renders with headless (the video test). Idempotent; safe to run again.
 #
 #   bash scripts/setup-dev.sh                        everything
 #   bash scripts/setup-dev.sh --prometheus-only DIR  only the Prometheus binaries, into DIR
@@ -38,6 +39,32 @@ provide_prometheus() {
     fi
 }
 
+# Headless OpenGL for MuJoCo's off-screen rendering (trulyppo eval --video and its test): EGL
+# with Mesa's software driver, from Debian's packages. Only the missing ones are installed (as
+# root; otherwise the command to run is printed and the script fails, since the video test
+# must not skip in CI).
+GL_PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0)
+provide_headless_gl() {
+    local missing=() p
+    if ! command -v dpkg-query >/dev/null 2>&1; then
+        echo "note: not a Debian system; headless rendering needs EGL with Mesa (${GL_PACKAGES[*]})"
+        return 0
+    fi
+    for p in "${GL_PACKAGES[@]}"; do
+        dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "ok installed" || missing+=("$p")
+    done
+    [ ${#missing[@]} -eq 0 ] && return 0
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+        echo "installing Debian's ${missing[*]} (headless MuJoCo rendering)"
+        apt-get update -qq >/dev/null || true
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+            "${missing[@]}" >/dev/null
+    else
+        echo "error: headless rendering needs: sudo apt-get install -y ${missing[*]}" >&2
+        return 1
+    fi
+}
+
 if [ "${1:-}" = "--prometheus-only" ]; then
     provide_prometheus "${2:?usage: setup-dev.sh --prometheus-only DIR}"
     exit 0
@@ -52,4 +79,5 @@ fi
 # (the image does, deploy/compose/Dockerfile) or PyPI's multi-GB CUDA build is pulled
 .venv/bin/pip install --quiet --disable-pip-version-check -e '.[test]'
 provide_prometheus .venv/bin
+provide_headless_gl
 echo "setup done: $(.venv/bin/python --version), $(.venv/bin/trulyppo --version)"

@@ -10,9 +10,10 @@ with the training envs' seeds (``seed + env index``).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -30,6 +31,9 @@ class EvalResult:
     env_id: str
     policy_version: int
     returns: list[float]
+    #: the episodes' MP4s (``trulyppo eval --video``), in episode order
+    videos: tuple[Path, ...] = ()
+    lengths: tuple[int, ...] = ()
 
     @property
     def mean(self) -> float:
@@ -51,9 +55,16 @@ class Episode:
 class PolicyEvaluator:
     """Runs deterministic episodes of given weights in one env it owns."""
 
-    def __init__(self, env_id: str, spec: PolicySpec, clip_actions: bool = True):
+    def __init__(
+        self,
+        env_id: str,
+        spec: PolicySpec,
+        clip_actions: bool = True,
+        env: Any = None,
+    ):
+        """``env``: an env of ``env_id`` made by the caller (one that renders, for videos)."""
         self.spec = spec
-        self.env = make_env(env_id)
+        self.env = env if env is not None else make_env(env_id)
         info = probe_env(env_id)
         # the same action path as the run's actors (TrainConfig.clip_actions)
         box_clip = spec.is_box and clip_actions
@@ -66,9 +77,11 @@ class PolicyEvaluator:
         obs_norm: Mapping[str, np.ndarray] | None,
         episodes: int,
         seed: int,
+        on_frame: Callable[[int], None] | None = None,
     ) -> list[Episode]:
         """``episodes`` greedy episodes of the weights ``state``; episode k resets with
-        ``seed + k``. ``obs_norm`` None or empty: the observations are used raw."""
+        ``seed + k``. ``obs_norm`` None or empty: the observations are used raw. ``on_frame(k)``
+        is called after the reset and after every step of episode k (to render it)."""
         policy = state if isinstance(state, NumpyPolicy) else NumpyPolicy(self.spec, state)
         if obs_norm:
             # normalize_obs's arithmetic with the sqrt hoisted (as the actors do)
@@ -77,6 +90,8 @@ class PolicyEvaluator:
         out = []
         for k in range(episodes):
             obs, _ = self.env.reset(seed=seed + k)
+            if on_frame is not None:
+                on_frame(k)
             total, length, done = 0.0, 0, False
             while not done:
                 x = np.asarray(obs, np.float64).reshape(-1)
@@ -86,6 +101,8 @@ class PolicyEvaluator:
                 if self.low is not None and self.high is not None:
                     a = np.minimum(np.maximum(a, self.low), self.high)
                 obs, r, term, trunc, _ = self.env.step(a)
+                if on_frame is not None:
+                    on_frame(k)
                 total += float(r)
                 length += 1
                 done = bool(term or trunc)
@@ -118,12 +135,32 @@ def load_policy(run_dir: Path) -> tuple[NumpyPolicy, dict[str, np.ndarray] | Non
     return NumpyPolicy(spec, st["weights"]), norm, cfg, version
 
 
-def evaluate(run_dir: Path, episodes: int, seed: int) -> EvalResult:
-    """``trulyppo eval``: greedy episodes of a run's latest checkpoint, seeds ``seed + k``."""
+def evaluate(run_dir: Path, episodes: int, seed: int, video_dir: Path | None = None) -> EvalResult:
+    """``trulyppo eval``: greedy episodes of a run's latest checkpoint, seeds ``seed + k``;
+    with ``video_dir`` each episode is also recorded there as an MP4 (the same episodes: the
+    rendering does not touch the simulation)."""
     policy, norm, cfg, version = load_policy(run_dir)
-    ev = PolicyEvaluator(cfg["env_id"], policy.spec, bool(cfg.get("clip_actions", True)))
+    env_id = cfg["env_id"]
+    clip = bool(cfg.get("clip_actions", True))
+    if video_dir is None:
+        ev = PolicyEvaluator(env_id, policy.spec, clip)
+        try:
+            eps = ev.run(policy, norm, episodes, seed)
+        finally:
+            ev.close()
+        return EvalResult(env_id, version, [e.ret for e in eps], (), tuple(e.length for e in eps))
+    from trulyppo_learner import video  # loads the renderer only when asked for
+
+    env = video.make_render_env(env_id)
+    ev = PolicyEvaluator(env_id, policy.spec, clip, env=env)
+    fps = float(env.metadata.get("render_fps") or 30)
+    videos = video.EpisodeVideos(video_dir, f"{env_id}-v{version}-seed{seed}", fps)
+    grab = video.render_frame(env)
     try:
-        eps = ev.run(policy, norm, episodes, seed)
+        eps = ev.run(policy, norm, episodes, seed, on_frame=lambda k: videos.frame(k, grab()))
     finally:
+        paths = videos.close()
         ev.close()
-    return EvalResult(cfg["env_id"], version, [e.ret for e in eps])
+    return EvalResult(
+        env_id, version, [e.ret for e in eps], tuple(paths), tuple(e.length for e in eps)
+    )
