@@ -7,7 +7,9 @@ repeat also checks the results are identical: every field of the two chunks, and
 outputs (max |diff| must be 0.0).
 
 - collector: Hopper-v5, 1024 steps per env, 1 env (the paper's layout) and 16 envs, observation
-  normalisation on (a fixed normaliser state), the same weights; microseconds per env step.
+  normalisation on (a fixed normaliser state), the same weights; microseconds per env step,
+  wall clock and this thread's CPU time (steadier on a shared machine: waiting for a core is
+  not counted).
 - gae: one [1024, V] chunk with terminations and truncations; milliseconds per call.
 
 Usage: ``python benchmarks/bench_collector.py [--repeats 9] [--envs 1,16] [--gae-envs 1,4,8,16]
@@ -82,10 +84,12 @@ def bench_collector(before: Any, envs: int, repeats: int) -> dict[str, Any]:
     for c in cols.values():
         c.set_weights(1, state, norm)
     us: dict[str, list[float]] = {"before": [], "after": []}
+    cpu_us: dict[str, list[float]] = {"before": [], "after": []}
     chunks: dict[str, list[Chunk]] = {"before": [], "after": []}
     for _, name in C.alternate(["before", "after"], repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         chunks[name].append(cols[name].collect())
+        cpu_us[name].append((time.thread_time() - c0) / (STEPS * envs) * 1e6)
         us[name].append((time.perf_counter() - t0) / (STEPS * envs) * 1e6)
     for c in cols.values():
         c.close()
@@ -93,6 +97,7 @@ def bench_collector(before: Any, envs: int, repeats: int) -> dict[str, Any]:
     return {
         "envs": envs,
         "us_per_env_step": {k: C.summary(v) for k, v in us.items()},
+        "cpu_us_per_env_step": {k: C.summary(v) for k, v in cpu_us.items()},
         "diff": diffs,
     }
 
@@ -153,7 +158,8 @@ def main() -> None:
         r = bench_collector(before_rollout, envs, args.repeats)
         res["collector"].append(r)
         same = "identical" if not r["diff"] else "DIFFER: " + ",".join(r["diff"])
-        rows.append(row(f"collect, {envs} env(s)", r, "us_per_env_step", "us/step", same))
+        rows.append(row(f"collect, {envs} env(s), wall", r, "us_per_env_step", "us/step", same))
+        rows.append(row(f"collect, {envs} env(s), CPU", r, "cpu_us_per_env_step", "us/step", same))
     for V in [int(x) for x in args.gae_envs.split(",") if x]:
         r = bench_gae(before_gae, V, args.repeats)
         res["gae"].append(r)
