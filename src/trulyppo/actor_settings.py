@@ -197,4 +197,14 @@ class StandaloneOptions:
         caller; ConfigError for a bad or missing value."""
         values = {**settings.from_env(cls, environ), **settings.from_namespace(cls, args)}
         settings.require(cls, values)
-        return cls(**values, **secrets)
+        return cls(**{**values, **secrets})
+
+    @classmethod
+    def resolve_args(cls, args: argparse.Namespace) -> None:
+        """The parser's step: the environment under the flags, written into ``args``; validated
+        when every required setting is there (else ``trulyppo actor`` refuses it at start)."""
+        values = {**settings.from_env(cls), **settings.from_namespace(cls, args)}
+        if all(s.name in values for s in settings.specs(cls) if s.required):
+            settings.write_back(cls(**values), args)
+        else:
+            settings.write_values(cls, values, args)

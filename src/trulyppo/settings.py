@@ -375,10 +375,15 @@ def check_types(obj: Any, kinds: Iterable[str] = _ALL_KINDS) -> None:
 def write_back(obj: Any, args: argparse.Namespace) -> None:
     """Put the resolved settings of ``obj`` into the flags' places in ``args`` (lists for
     repeatable flags, the flag's unit for scaled ones), so code reading ``args`` sees them."""
-    for s in specs(type(obj)):
-        if not s.is_setting:
+    write_values(type(obj), {s.name: getattr(obj, s.name) for s in specs(type(obj))}, args)
+
+
+def write_values(cls: type, values: Mapping[str, Any], args: argparse.Namespace) -> None:
+    """:func:`write_back` of some settings of ``cls`` (field name -> value)."""
+    for s in specs(cls):
+        if not s.is_setting or s.name not in values:
             continue
-        v = getattr(obj, s.name)
+        v = values[s.name]
         if s.kind == "strs":
             v = list(v)
         elif s.scale is not None:

@@ -117,12 +117,9 @@ def _add_actor_flags(p: argparse.ArgumentParser) -> None:
     from trulyppo import settings
     from trulyppo.actor_settings import StandaloneOptions
 
-    def resolve(ns: argparse.Namespace) -> None:
-        settings.write_back(StandaloneOptions.from_args(ns), ns)
-
     settings.add_flags(p, StandaloneOptions)
     if isinstance(p, OneLineParser):
-        p.resolvers.append(resolve)
+        p.resolvers.append(StandaloneOptions.resolve_args)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -221,18 +221,27 @@ def test_actor_flags_env_and_the_truth_of_its_help(
     ],
 )
 def test_a_bad_actor_value_is_one_line_and_status_2(
-    parser: argparse.ArgumentParser,
-    capsys: pytest.CaptureFixture[str],
-    argv: list[str],
-    needle: str,
+    capsys: pytest.CaptureFixture[str], argv: list[str], needle: str
 ) -> None:
-    with pytest.raises(SystemExit) as exc:
-        parser.parse_args(argv)
-    assert exc.value.code == 2
+    from trulyppo_app.cli import main
+
+    try:
+        code = main(argv)  # required settings: refused when the actor starts, not at parse time
+    except SystemExit as e:
+        code = e.code
+    assert code == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1, lines
     assert lines[0].startswith("trulyppo: error:")
     assert needle in lines[0], lines[0]
+
+
+def test_an_actor_namespace_parses_without_its_required_settings(
+    parser: argparse.ArgumentParser,
+) -> None:
+    """Only read, not run (tests/reliability/test_security.py reads the actor's flags)."""
+    a = parser.parse_args(["actor", "--run-id", "r", "--connect", "tcp/h:1", "--zenoh-mtls"])
+    assert (a.run_id, a.zenoh_connect, a.zenoh_mtls, a.env_id) == ("r", ["tcp/h:1"], True, None)
 
 
 # --- the id rule: the CLI refuses exactly what the transport refuses ------------------------------

@@ -37,6 +37,7 @@ def hidden_from_state(state: dict[str, Any]) -> tuple[int, ...]:
 
 def run_standalone(args: argparse.Namespace) -> int:
     """``trulyppo actor``: join the learner of ``--run-id`` and collect until stopped."""
+    StandaloneOptions.from_args(args)  # a missing or bad setting is refused before anything
     if not getattr(args, "run_key_file", None):
         sys.stderr.write(
             "trulyppo: error: --run-key-file is required: the learner keeps its run key in "
