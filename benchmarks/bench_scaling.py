@@ -8,11 +8,12 @@ steps/s from updates.jsonl (first ``--warmup`` updates excluded) and the learner
 update time, per mode (sync, async), median of ``--repeats`` alternated runs.
 
 Part 2, collection alone: the actor service's loop (``trulyppo_actor.actor.ActorLoop``, async
-mode, 1 env x 1024 steps) in 1 or 2 plain processes, connected over Zenoh to a receiver built
-here from the library pieces: a peer session, ``WeightsBroadcaster`` holding the initial
-weights, a ``BoundedInbox`` on the trajectory topic and ``wire.decode_chunk`` on every chunk,
-no training. Env steps/s received over ``--window`` seconds once every actor has delivered 2
-chunks (target: 2 actors >= 1.8x 1 actor).
+mode, 1 env x 1024 steps) in 1 or 2 plain processes playing Ray slots 0 and 1 (their Zenoh
+settings and signing keys as the learner issues them), connected to the learner runtime's own
+endpoint (``trulyppo_learner.endpoint.LearnerEndpoint``: its session, the weights broadcaster
+holding the initial weights, the mac-checked inbox, decode + validation + the ownership and
+replay checks on every chunk), no training. Env steps/s received over ``--window`` seconds
+once every actor has delivered 2 chunks (target: 2 actors >= 1.8x 1 actor).
 
 Writes the table to stdout and the figure to ``docs/images/scaling.png`` (``--png``).
 
@@ -24,6 +25,7 @@ from __future__ import annotations
 import _common as C  # first: pins BLAS threads  # isort: skip
 
 import argparse
+import hashlib
 import math
 import os
 import signal
@@ -42,15 +44,27 @@ RUN_ID = "bench-scaling"
 RUN_KEY = b"trulyppo-benchmark-run-key-32byt"
 
 
+def slot_key(index: int) -> bytes:
+    """Slot ``index``'s signing key, known to both processes (a real learner issues a random
+    one through Ray)."""
+    return hashlib.sha256(RUN_KEY + f"/actor-{index}".encode()).digest()
+
+
+def _options(port: int) -> Any:
+    from trulyppo_learner.runtime_options import RuntimeOptions
+
+    return RuntimeOptions(zenoh_listen=(f"tcp/127.0.0.1:{port}",))
+
+
 # --------------------------------------------------------------------------------------------
 # part 2: collection alone
 # --------------------------------------------------------------------------------------------
 def actor_main(port: int, index: int, envs: int, steps: int) -> None:
     """One actor process: ActorLoop (async) until SIGTERM."""
-    from trulyppo import transport
     from trulyppo.actor_settings import ActorSettings
     from trulyppo.config import build_config
     from trulyppo_actor.actor import ActorLoop
+    from trulyppo_learner.endpoint import actor_zenoh
 
     cfg = build_config(
         {
@@ -62,9 +76,10 @@ def actor_main(port: int, index: int, envs: int, steps: int) -> None:
         },
         discrete=False,
     )
-    zs = transport.ZenohSettings(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+    zcfg = actor_zenoh(_options(port), index)  # what the learner hands slot ``index``
     env_ids = tuple(range(index * envs, (index + 1) * envs))
-    settings = ActorSettings.for_run(cfg, RUN_ID, f"actor-{index}", env_ids, zs.to_dict(), RUN_KEY)
+    name = f"actor-{index}"
+    settings = ActorSettings.for_run(cfg, RUN_ID, name, env_ids, zcfg, RUN_KEY, slot_key(index))
     loop = ActorLoop(settings, incarnation="bench")
     signal.signal(signal.SIGTERM, lambda *_: loop.stop())
     try:
@@ -76,9 +91,10 @@ def actor_main(port: int, index: int, envs: int, steps: int) -> None:
 def collection_alone(
     n_actors: int, envs: int, window: float, timeout: float = 120.0
 ) -> dict[str, Any]:
-    from trulyppo import transport, wire
     from trulyppo.config import build_config
-    from trulyppo_learner.core import Learner, policy_spec
+    from trulyppo_learner.core import Learner
+    from trulyppo_learner.endpoint import LearnerEndpoint
+    from trulyppo_learner.supervisor import UP, Slot
 
     steps = 1024
     cfg = build_config(
@@ -92,73 +108,24 @@ def collection_alone(
         },
         discrete=False,
     )
-    spec = policy_spec(cfg)
     port = C.free_port()
-    max_bytes = transport.DEFAULT_MAX_MESSAGE_BYTES
-    chunk_spec = wire.ChunkSpec(
-        run_id=RUN_ID,
-        obs_dim=spec.obs_dim,
-        action_kind=spec.action_kind,
-        act_dim=spec.act_dim,
-        dist_param_dim=spec.dist_param_dim,
-        max_steps=4096,
-        max_envs=1024,
-        max_bytes=max_bytes,
+    # the slots are up from the start: the actor processes below play them
+    ep = LearnerEndpoint(
+        cfg,
+        RUN_ID,
+        _options(port),
+        run_key=RUN_KEY,
+        slot_keys=[slot_key(i) for i in range(n_actors)],
+        slots=[
+            Slot(i, tuple(range(i * envs, (i + 1) * envs)), None, None, state=UP)
+            for i in range(n_actors)
+        ],
     )
-    session = transport.open_session(
-        transport.ZenohSettings(mode="peer", listen=(f"tcp/127.0.0.1:{port}",))
-    )
-    inbox = transport.BoundedInbox(capacity=64, max_bytes=256 << 20)
-    sub = transport.subscribe(session, transport.traj_selector(RUN_ID), inbox)
-    bc = transport.WeightsBroadcaster(session, RUN_ID, max_bytes)
-    bc.publish(wire.encode_weights(Learner(cfg, RUN_ID).weights_message(), RUN_KEY))
-    procs = [
-        subprocess.Popen(
-            [
-                sys.executable,
-                __file__,
-                "--_actor",
-                str(port),
-                "--_index",
-                str(i),
-                "--_envs",
-                str(envs),
-                "--_steps",
-                str(steps),
-            ],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-            env=C.bench_env(),
-        )
-        for i in range(n_actors)
-    ]
-    arrivals: list[tuple[float, str, int]] = []
-    counts: dict[str, int] = {}
-    decode_s: list[float] = []
+    ep.open()
+    ep.publish(Learner(cfg, RUN_ID).weights_message())
+    procs = [_start_actor(port, i, envs, steps) for i in range(n_actors)]
     try:
-        deadline = time.monotonic() + timeout
-        t_start = math.inf
-        load = C.load_average()
-        while time.monotonic() < deadline:
-            msg = inbox.get(0.5)
-            if msg is None:
-                if any(p.poll() is not None for p in procs):
-                    raise RuntimeError("an actor process died")
-                continue
-            t0 = time.monotonic()
-            chunk = wire.decode_chunk(msg.payload, chunk_spec, actor_id=msg.key.rsplit("/", 1)[-1])
-            decode_s.append(time.monotonic() - t0)
-            counts[chunk.actor_id] = counts.get(chunk.actor_id, 0) + 1
-            arrivals.append((msg.received_at, chunk.actor_id, chunk.env_steps))
-            if math.isinf(t_start) and len(counts) == n_actors and min(counts.values()) >= 2:
-                t_start = msg.received_at
-                load = C.load_average()
-                cpu0 = [C.cpu_seconds(p.pid) for p in procs]
-                mach0 = C.machine_cpu_seconds()
-            if msg.received_at >= t_start + window:
-                cpu1 = [C.cpu_seconds(p.pid) for p in procs]
-                mach1 = C.machine_cpu_seconds()
-                break
+        res = _receive(ep, procs, n_actors, window, timeout)
     finally:
         for p in procs:
             if p.poll() is None:
@@ -169,9 +136,50 @@ def collection_alone(
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
-        sub.undeclare()
-        bc.close()
-        session.close()
+        ep.close()
+    return {**res, "actors": n_actors, "envs_per_actor": envs, "inbox_dropped": ep.inbox.dropped}
+
+
+def _start_actor(port: int, index: int, envs: int, steps: int) -> subprocess.Popen[bytes]:
+    cmd = [sys.executable, __file__, "--_actor", str(port), "--_index", str(index)]
+    cmd += ["--_envs", str(envs), "--_steps", str(steps)]
+    return subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=C.bench_env()
+    )
+
+
+def _receive(
+    ep: Any, procs: list[subprocess.Popen[bytes]], n_actors: int, window: float, timeout: float
+) -> dict[str, Any]:
+    """Receive for ``window`` seconds once every actor delivered 2 chunks: the rates."""
+    arrivals: list[tuple[float, str, int]] = []
+    counts: dict[str, int] = {}
+    decode_s: list[float] = []
+    deadline = time.monotonic() + timeout
+    t_start = math.inf
+    load = C.load_average()
+    while time.monotonic() < deadline:
+        msg = ep.inbox.get(0.5)
+        if msg is None:
+            if any(p.poll() is not None for p in procs):
+                raise RuntimeError("an actor process died")
+            continue
+        t0 = time.monotonic()
+        chunk = ep.decode(msg, 0)
+        decode_s.append(time.monotonic() - t0)
+        if chunk is None:
+            raise RuntimeError(f"the learner's endpoint rejected a chunk: {ep.stats}")
+        counts[chunk.actor_id] = counts.get(chunk.actor_id, 0) + 1
+        arrivals.append((msg.received_at, chunk.actor_id, chunk.env_steps))
+        if math.isinf(t_start) and len(counts) == n_actors and min(counts.values()) >= 2:
+            t_start = msg.received_at
+            load = C.load_average()
+            cpu0 = [C.cpu_seconds(p.pid) for p in procs]
+            mach0 = C.machine_cpu_seconds()
+        if msg.received_at >= t_start + window:
+            cpu1 = [C.cpu_seconds(p.pid) for p in procs]
+            mach1 = C.machine_cpu_seconds()
+            break
     if math.isinf(t_start):
         raise RuntimeError("the actors never reached steady state")
     t_end = arrivals[-1][0]
@@ -183,13 +191,10 @@ def collection_alone(
         "actor_cpu_cores": actor_cpu / wall,
         "machine_busy_cores": busy / wall,
         "other_cpu_cores": (busy - actor_cpu) / wall,
-        "actors": n_actors,
-        "envs_per_actor": envs,
         "sps": steps_in / (t_end - t_start),
         "window_s": t_end - t_start,
         "chunks": len(arrivals),
         "decode_ms": 1e3 * C.median(decode_s),
-        "inbox_dropped": inbox.dropped,
         "load": list(load),
     }
 
@@ -257,6 +262,7 @@ def benchmark(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     return {"cases": cases, "runs": out}
 
 
+# (long: one row dict per configuration, field by field)
 def summarise(res: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
     runs = res["runs"]
     train_rows = []
@@ -342,6 +348,7 @@ def summarise(res: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+# (long: table layouts, one statement per column)
 def print_report(s: dict[str, Any]) -> None:
     cfg = s["config"]
     print(
@@ -435,6 +442,7 @@ def print_report(s: dict[str, Any]) -> None:
     )
 
 
+# (long: one matplotlib call per figure element)
 def plot(s: dict[str, Any], path: Path) -> None:
     import matplotlib
 

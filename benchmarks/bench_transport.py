@@ -1,18 +1,23 @@
 """Actor <-> learner transport over Zenoh on loopback, with the real ``trulyppo.wire`` and
 ``trulyppo.transport`` modules, in two processes set up as in a ``trulyppo train`` run.
 
-The parent plays the learner: a peer session listening on 127.0.0.1 (a free port), a
-``BoundedInbox`` subscribed to ``trulyppo/<run>/traj/**``, ``wire.decode_chunk`` with the
-learner's ``ChunkSpec``, and a ``WeightsBroadcaster`` publishing ``Learner.weights_message()``.
-The child plays an actor: a client session connected to it, ``Collector`` on Hopper-v5
-(1 env x 1024 steps), ``wire.encode_chunk`` + the trajectory publisher, and a capacity-1 weights
-inbox whose messages it decodes and swaps in (``Collector.set_weights``: NumpyPolicy build).
+The parent plays the learner with the runtime's own endpoint
+(``trulyppo_learner.endpoint.LearnerEndpoint``, wired as ``DistributedRuntime`` wires it): a
+peer session listening on 127.0.0.1 (a free port), the inbox on ``trulyppo/<run>/traj/**`` that
+admits only chunks whose mac verifies under their slot's key, decode + validation + the
+ownership and replay checks, and the weights broadcaster publishing
+``Learner.weights_message()``. The child plays the actor of slot 0: a client session with the
+Zenoh settings the learner gives that slot, ``Collector`` on Hopper-v5 (1 env x 1024 steps),
+``wire.encode_chunk`` signed with the slot's key + the trajectory publisher, and a capacity-1
+weights inbox whose messages it decodes and swaps in (``Collector.set_weights``: NumpyPolicy
+build).
 
 Measured:
 
-1. chunks one at a time (30 ms apart, nothing queued): encode, put, transit (put start ->
-   the learner's receive callback), decode; their sum against the time to collect one
-   1024-step chunk in the same actor process (target: transport <= 5% of collection);
+1. chunks one at a time (30 ms apart, nothing queued): encode (mac included), put, transit
+   (put start -> the learner's inbox, after its mac check), decode (and the endpoint's checks);
+   their sum against the time to collect one 1024-step chunk in the same actor process (target:
+   transport <= 5% of collection);
 2. chunks back to back: MB/s and chunks/s from the first encode to the last decode;
 3. weights broadcasts (40 ms apart): latency from the learner's publish call (encode
    included) to the actor's swap being done (decode + NumpyPolicy build), p50 / p90 / max
@@ -30,6 +35,7 @@ import _common as C  # first: pins BLAS threads  # isort: skip
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import math
 import subprocess
@@ -51,45 +57,39 @@ def _config() -> Any:
     return build_config({"env_id": "Hopper-v5", "checkpoint_every": 0}, discrete=False)
 
 
+def _options(port: int) -> Any:
+    from trulyppo_learner.runtime_options import RuntimeOptions
+
+    # inbox capacity above the burst: this measures the link, not the drop-oldest policy
+    return RuntimeOptions(zenoh_listen=(f"tcp/127.0.0.1:{port}",), inbox_capacity=4096)
+
+
+def _slot_key() -> bytes:
+    """Slot 0's signing key, known to both processes (a real learner issues a random one
+    through Ray)."""
+    return hashlib.sha256(RUN_KEY + b"/actor-0").digest()
+
+
 # --------------------------------------------------------------------------------------------
 # the actor process
 # --------------------------------------------------------------------------------------------
 def actor_main(port: int, n_chunks: int, n_burst: int, n_weights: int, n_collect: int) -> None:
     from trulyppo import pin_threads, transport, wire
     from trulyppo.actor_settings import ActorSettings
-    from trulyppo.rollout import Collector
-    from trulyppo_learner.core import Learner
+    from trulyppo_learner.endpoint import actor_zenoh
 
     pin_threads()
     cfg = _config()
-    settings = ActorSettings.for_run(cfg, RUN_ID, "actor-0", (0,), {}, RUN_KEY)
-    spec = settings.spec()
-    zs = transport.ZenohSettings(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+    zcfg = actor_zenoh(_options(port))  # what the learner hands its slot 0
+    settings = ActorSettings.for_run(cfg, RUN_ID, "actor-0", (0,), zcfg, RUN_KEY, _slot_key())
+    zs = transport.ZenohSettings.from_dict(zcfg)
     session = transport.open_session(zs)
     pub = transport.declare_trajectory_publisher(
         session, transport.traj_key(RUN_ID, ACTOR_NAME), zs.max_message_bytes
     )
     winbox = transport.BoundedInbox(capacity=1, max_bytes=2 * zs.max_message_bytes)
     wsub = transport.subscribe(session, transport.weights_key(RUN_ID), winbox)
-    collector = Collector(
-        cfg.env_id,
-        (0,),
-        cfg.seed,
-        spec,
-        cfg.steps_per_env,
-        RUN_ID,
-        ACTOR_NAME,
-        normalize=cfg.normalize_obs,
-    )
-    w0 = Learner(cfg, RUN_ID).weights_message()
-    collector.set_weights(0, w0.state, w0.obs_norm)
-    collect_s: list[float] = []
-    chunks = []
-    for _ in range(n_collect + 1):  # the first one warms up (allocations, MuJoCo caches)
-        t0 = time.monotonic()
-        chunks.append(collector.collect())
-        collect_s.append(time.monotonic() - t0)
-    collect_s = collect_s[1:]
+    collector, chunks, collect_s = _collect(cfg, settings, n_collect)
     deadline = time.monotonic() + 20
     while not pub.has_subscribers and time.monotonic() < deadline:
         time.sleep(0.01)
@@ -99,7 +99,7 @@ def actor_main(port: int, n_chunks: int, n_burst: int, n_weights: int, n_collect
     def send(seq: int) -> tuple[float, float, float, int]:
         chunk = dataclasses.replace(chunks[seq % len(chunks)], seq=seq)
         t0 = time.monotonic()
-        payload = wire.encode_chunk(chunk)
+        payload = wire.encode_chunk(chunk, _slot_key())
         t1 = time.monotonic()
         pub.put(payload)
         t2 = time.monotonic()
@@ -111,24 +111,7 @@ def actor_main(port: int, n_chunks: int, n_burst: int, n_weights: int, n_collect
         time.sleep(0.03)
     time.sleep(0.5)
     burst = [send(n_chunks + i) for i in range(n_burst)]
-    # weights: as a sync actor between chunks, blocked on the inbox
-    swaps = []
-    version = 0
-    deadline = time.monotonic() + 60
-    while version < n_weights and time.monotonic() < deadline:
-        msg = winbox.get(1.0)
-        if msg is None:
-            continue
-        t_recv = msg.received_at
-        t0 = time.monotonic()
-        w = wire.decode_weights(
-            msg.payload, run_id=RUN_ID, max_bytes=zs.max_message_bytes, key=RUN_KEY
-        )
-        t1 = time.monotonic()
-        collector.set_weights(w.policy_version, w.state, w.obs_norm)
-        t2 = time.monotonic()
-        version = w.policy_version
-        swaps.append((version, t_recv, t0, t1, t2, len(msg.payload)))
+    swaps = _swap_weights(winbox, collector, zs.max_message_bytes, n_weights)
     out = {
         "collect_s": collect_s,
         "collect_env_step_s": collector.times.env_step,
@@ -145,56 +128,78 @@ def actor_main(port: int, n_chunks: int, n_burst: int, n_weights: int, n_collect
     collector.close()
 
 
+def _collect(cfg: Any, settings: Any, n_collect: int) -> tuple[Any, list[Any], list[float]]:
+    """The actor's collector under the initial weights, and ``n_collect`` timed chunks."""
+    from trulyppo.rollout import Collector
+    from trulyppo_learner.core import Learner
+
+    collector = Collector(
+        cfg.env_id,
+        (0,),
+        cfg.seed,
+        settings.spec(),
+        cfg.steps_per_env,
+        RUN_ID,
+        ACTOR_NAME,
+        normalize=cfg.normalize_obs,
+    )
+    w0 = Learner(cfg, RUN_ID).weights_message()
+    collector.set_weights(0, w0.state, w0.obs_norm)
+    collect_s: list[float] = []
+    chunks = []
+    for _ in range(n_collect + 1):  # the first one warms up (allocations, MuJoCo caches)
+        t0 = time.monotonic()
+        chunks.append(collector.collect())
+        collect_s.append(time.monotonic() - t0)
+    return collector, chunks, collect_s[1:]
+
+
+def _swap_weights(winbox: Any, collector: Any, max_bytes: int, n_weights: int) -> list[Any]:
+    """Weights as a sync actor takes them between chunks: blocked on the inbox."""
+    from trulyppo import wire
+
+    swaps = []
+    version = 0
+    deadline = time.monotonic() + 60
+    while version < n_weights and time.monotonic() < deadline:
+        msg = winbox.get(1.0)
+        if msg is None:
+            continue
+        t_recv = msg.received_at
+        t0 = time.monotonic()
+        w = wire.decode_weights(msg.payload, run_id=RUN_ID, max_bytes=max_bytes, key=RUN_KEY)
+        t1 = time.monotonic()
+        collector.set_weights(w.policy_version, w.state, w.obs_norm)
+        t2 = time.monotonic()
+        version = w.policy_version
+        swaps.append((version, t_recv, t0, t1, t2, len(msg.payload)))
+    return swaps
+
+
 # --------------------------------------------------------------------------------------------
 # the learner process
 # --------------------------------------------------------------------------------------------
 def learner_round(args: argparse.Namespace) -> dict[str, Any]:
-    from trulyppo import pin_threads, transport, wire
-    from trulyppo_learner.core import Learner, policy_spec
+    from trulyppo import pin_threads
+    from trulyppo_learner.core import Learner
+    from trulyppo_learner.endpoint import LearnerEndpoint
+    from trulyppo_learner.supervisor import UP, Slot
 
     pin_threads()
     cfg = _config()
-    spec = policy_spec(cfg)
     port = C.free_port()
-    max_bytes = transport.DEFAULT_MAX_MESSAGE_BYTES
-    chunk_spec = wire.ChunkSpec(  # as DistributedRuntime builds it
-        run_id=RUN_ID,
-        obs_dim=spec.obs_dim,
-        action_kind=spec.action_kind,
-        act_dim=spec.act_dim,
-        dist_param_dim=spec.dist_param_dim,
-        max_steps=max(cfg.steps_per_env, 4096),
-        max_envs=1024,
-        max_bytes=max_bytes,
+    # slot 0 is up from the start: the actor process below plays it
+    ep = LearnerEndpoint(
+        cfg,
+        RUN_ID,
+        _options(port),
+        run_key=RUN_KEY,
+        slot_keys=[_slot_key()],
+        slots=[Slot(0, (0,), None, None, state=UP)],
     )
-    session = transport.open_session(
-        transport.ZenohSettings(mode="peer", listen=(f"tcp/127.0.0.1:{port}",))
-    )
-    # capacity above the burst: this measures the link, not the drop-oldest policy
-    inbox = transport.BoundedInbox(capacity=4096, max_bytes=1 << 30)
-    sub = transport.subscribe(session, transport.traj_selector(RUN_ID), inbox)
-    bc = transport.WeightsBroadcaster(session, RUN_ID, max_bytes)
+    ep.open()
     learner = Learner(cfg, RUN_ID)
-    child = subprocess.Popen(
-        [
-            sys.executable,
-            __file__,
-            "--_actor",
-            str(port),
-            "--chunks",
-            str(args.chunks),
-            "--burst",
-            str(args.burst),
-            "--weights",
-            str(args.weights),
-            "--collect",
-            str(args.collect),
-        ],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        text=True,
-        env=C.bench_env(),
-    )
+    child = _start_actor(args, port)
     assert child.stdin is not None
     assert child.stdout is not None
     try:
@@ -204,32 +209,8 @@ def learner_round(args: argparse.Namespace) -> dict[str, Any]:
         load = C.load_average()
         child.stdin.write("go\n")
         child.stdin.flush()
-        total = args.chunks + args.burst
-        recv: dict[int, tuple[float, float, float]] = {}
-        deadline = time.monotonic() + 120
-        while len(recv) < total and time.monotonic() < deadline:
-            msg = inbox.get(1.0)
-            if msg is None:
-                continue
-            t0 = time.monotonic()
-            chunk = wire.decode_chunk(msg.payload, chunk_spec, actor_id=msg.key.rsplit("/", 1)[-1])
-            t1 = time.monotonic()
-            recv[chunk.seq] = (msg.received_at, t0, t1)
-        # weights: wait until the actor listens, then broadcast, 40 ms apart
-        deadline = time.monotonic() + 20
-        while not bc.publisher.has_subscribers and time.monotonic() < deadline:
-            time.sleep(0.01)
-        pubs: dict[int, tuple[float, float, float]] = {}
-        base = learner.weights_message()
-        for v in range(1, args.weights + 1):
-            msg_w = dataclasses.replace(base, policy_version=v)
-            t0 = time.monotonic()
-            payload = wire.encode_weights(msg_w, RUN_KEY)
-            t1 = time.monotonic()
-            bc.publish(payload)
-            t2 = time.monotonic()
-            pubs[v] = (t0, t1, t2)
-            time.sleep(0.04)
+        recv = _receive(ep, args.chunks + args.burst)
+        pubs = _broadcast(ep, learner, args.weights)
         result = None
         for line in child.stdout:
             if line.startswith("RESULT "):
@@ -242,10 +223,55 @@ def learner_round(args: argparse.Namespace) -> dict[str, Any]:
         if child.poll() is None:
             child.kill()
             child.wait()
-        sub.undeclare()
-        bc.close()
-        session.close()
-    return analyse(result, recv, pubs, args, load, inbox.dropped)
+        ep.close()
+    return analyse(result, recv, pubs, args, load, ep.inbox.dropped)
+
+
+def _start_actor(args: argparse.Namespace, port: int) -> subprocess.Popen[str]:
+    cmd = [sys.executable, __file__, "--_actor", str(port), "--chunks", str(args.chunks)]
+    cmd += ["--burst", str(args.burst), "--weights", str(args.weights)]
+    cmd += ["--collect", str(args.collect)]
+    return subprocess.Popen(
+        cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=C.bench_env()
+    )
+
+
+def _receive(ep: Any, total: int) -> dict[int, tuple[float, float, float]]:
+    """Every chunk through the endpoint's decode and checks: seq -> (arrival, t0, t1)."""
+    recv: dict[int, tuple[float, float, float]] = {}
+    deadline = time.monotonic() + 120
+    while len(recv) < total and time.monotonic() < deadline:
+        msg = ep.inbox.get(1.0)
+        if msg is None:
+            continue
+        t0 = time.monotonic()
+        chunk = ep.decode(msg, 0)
+        t1 = time.monotonic()
+        if chunk is None:
+            raise RuntimeError(f"the learner's endpoint rejected a chunk: {ep.stats}")
+        recv[chunk.seq] = (msg.received_at, t0, t1)
+    return recv
+
+
+def _broadcast(ep: Any, learner: Any, n: int) -> dict[int, tuple[float, float, float]]:
+    """``n`` weights versions, 40 ms apart, once the actor listens: v -> (t0, encoded, sent)."""
+    from trulyppo import wire
+
+    deadline = time.monotonic() + 20
+    while not ep.weights.publisher.has_subscribers and time.monotonic() < deadline:
+        time.sleep(0.01)
+    pubs: dict[int, tuple[float, float, float]] = {}
+    base = learner.weights_message()
+    for v in range(1, n + 1):
+        msg_w = dataclasses.replace(base, policy_version=v)
+        t0 = time.monotonic()
+        payload = wire.encode_weights(msg_w, RUN_KEY)
+        t1 = time.monotonic()
+        ep.weights.publish(payload)
+        t2 = time.monotonic()
+        pubs[v] = (t0, t1, t2)
+        time.sleep(0.04)
+    return pubs
 
 
 def analyse(
@@ -310,6 +336,7 @@ def analyse(
     }
 
 
+# (long: one table row per measured quantity, nothing worth factoring out)
 def print_report(rounds: list[dict[str, Any]], args: argparse.Namespace) -> dict[str, Any]:
     def med(k: str) -> float:
         return C.median([r[k] for r in rounds])
@@ -328,15 +355,19 @@ def print_report(rounds: list[dict[str, Any]], args: argparse.Namespace) -> dict
         + f" on {C.CORES} cores\n"
     )
     rows = [
-        ["encode_chunk (actor)", f"{1e3 * med('encode_s'):.3f}", rng("encode_s", spec=".3f")],
+        [
+            "encode_chunk + mac (actor)",
+            f"{1e3 * med('encode_s'):.3f}",
+            rng("encode_s", spec=".3f"),
+        ],
         ["publisher put (actor)", f"{1e3 * med('put_s'):.3f}", rng("put_s", spec=".3f")],
         [
-            "transit: put -> learner callback",
+            "transit: put -> learner inbox (mac checked)",
             f"{1e3 * med('transit_s'):.3f}",
             rng("transit_s", spec=".3f"),
         ],
         [
-            "decode_chunk + validation (learner)",
+            "decode + validation + checks (learner)",
             f"{1e3 * med('decode_s'):.3f}",
             rng("decode_s", spec=".3f"),
         ],
