@@ -15,7 +15,6 @@ the run directory, the run key, metrics, a clean stop on SIGTERM/Ctrl-C) happens
 from __future__ import annotations
 
 import logging
-import re
 import secrets
 import time
 from collections.abc import Callable, Mapping
@@ -30,7 +29,7 @@ from trulyppo.config import TrainConfig, build_config
 from trulyppo.errors import ConfigError, UserError
 from trulyppo.normalize import CLIP, EPS
 from trulyppo.policy import NumpyPolicy
-from trulyppo.wire import ID_RULE, is_valid_id
+from trulyppo.wire import ID_RULE, id_part, is_valid_id
 from trulyppo_learner import checkpoint
 from trulyppo_learner.evaluate import EvalResult, evaluate, load_policy
 from trulyppo_learner.jsonl import read_records
@@ -61,8 +60,7 @@ def config(env_id: str = "Hopper-v5", surrogate: str = "truly-ppo", **settings: 
 def default_run_id(env_id: str, surrogate: str) -> str:
     """``<env>-<surrogate>-<yyyymmdd-hhmmss>-<4 hex>``, a valid run id (wire.ID_RULE)."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    base = re.sub(r"[^A-Za-z0-9_.-]", "_", f"{env_id}-{surrogate}").lstrip("_.-")[:40]
-    return f"{base or 'run'}-{stamp}-{secrets.token_hex(2)}"
+    return f"{id_part(f'{env_id}-{surrogate}', 40) or 'run'}-{stamp}-{secrets.token_hex(2)}"
 
 
 class MetricsServeError(UserError, OSError):

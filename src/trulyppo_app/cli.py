@@ -19,7 +19,6 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import logging  # noqa: E402
-import secrets  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable, Sequence  # noqa: E402
@@ -268,13 +267,6 @@ def build_parser() -> argparse.ArgumentParser:
 def _fail(msg: str, code: int = EXIT_USAGE) -> NoReturn:
     sys.stderr.write(f"{PROG}: error: {msg}\n")
     raise SystemExit(code)
-
-
-def _default_run_id(env_id: str, surrogate: str) -> str:
-    from trulyppo.wire import id_part
-
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    return f"{id_part(f'{env_id}-{surrogate}', 40) or 'run'}-{stamp}-{secrets.token_hex(2)}"
 
 
 def env_var_name(field_name: str) -> str:

@@ -23,6 +23,7 @@ written in the same layout, e.g. by ``benchmarks/sb3_baseline.py``, appears in t
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import math
 import os
@@ -43,6 +44,7 @@ from trulyppo import measures
 from trulyppo.config import ConfigError, TrainConfig, build_config
 from trulyppo.errors import UserError
 from trulyppo.surrogates import PARAM_KEYWORDS
+from trulyppo.wire import MAX_ACTOR_ID_LEN
 from trulyppo_learner.jsonl import read_records
 
 RUNS_DIR = "runs"
@@ -163,8 +165,14 @@ class RunPlan:
 
     @property
     def run_id(self) -> str:
-        rid = _SAFE.sub("-", f"cmp-{self.env_id}-{self.variant.dirname}-s{self.seed}")
-        return rid.strip(".-")[:64].rstrip(".-") or "cmp"
+        full = f"cmp-{self.env_id}-{self.variant.dirname}-s{self.seed}"
+        rid = _SAFE.sub("-", full).strip(".-")
+        if len(rid) <= MAX_ACTOR_ID_LEN:
+            return rid
+        # cut to the id rule's length; a digest of the whole name keeps two long variants that
+        # share a prefix apart (their Zenoh keys would otherwise be the same run's)
+        digest = hashlib.sha256(full.encode()).hexdigest()[:8]
+        return f"{rid[: MAX_ACTOR_ID_LEN - 9].rstrip('.-')}-{digest}"
 
 
 def plan_grid(

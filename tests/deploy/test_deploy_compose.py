@@ -628,7 +628,8 @@ def test_the_images_install_command_builds_the_package_from_the_copied_files(
         entry_points = next(n for n in names if n.endswith("entry_points.txt"))
         eps = z.read(entry_points).decode()
     for mod in (
-        "trulyppo/cli.py",
+        "trulyppo_app/cli.py",
+        "trulyppo_app/api.py",
         "trulyppo/transport.py",
         "trulyppo_actor/actor.py",
         "trulyppo_learner/distributed.py",

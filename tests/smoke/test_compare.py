@@ -42,6 +42,19 @@ def test_parse_variants() -> None:
     assert vs[2].overrides == (("hidden", [32, 32]), ("clip_actions", False))
 
 
+def test_long_variants_get_valid_distinct_run_ids(tmp_path: Path) -> None:
+    """Run ids follow the transport's id rule; two long variants that share the first 64
+    characters still get different ids (the same id would share Zenoh keys)."""
+    from trulyppo.wire import is_valid_id
+
+    long = "truly-ppo:alpha=20:clip_actions=false:bootstrap_truncation=false:reset_reward_return="
+    vs = C.parse_variants(f"{long}false,{long}true,ppo")
+    ids = [C.RunPlan("HumanoidStandup-v5", v, 12, {}, tmp_path).run_id for v in vs]
+    assert all(is_valid_id(i) for i in ids), ids
+    assert len(set(ids)) == 3
+    assert ids[2] == "cmp-HumanoidStandup-v5-ppo-s12"  # short ids are unchanged (resumable grids)
+
+
 @pytest.mark.parametrize(
     ("surrogates", "sets", "message"),
     [

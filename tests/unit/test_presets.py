@@ -161,7 +161,7 @@ def test_annealing_of_the_discrete_preset_hand_computed() -> None:
         learner.env_steps = steps
         learner._anneal()
         u = learner.updater
-        seen.append((u.settings.lr, u.adam.lr, learner.surrogate.epsilon, u.settings.value_clip))
+        seen.append((u.settings.lr, u.lr, learner.surrogate.epsilon, u.settings.value_clip))
     f = np.array([1.0, 0.75, 0.25, 1 / 4096, 1e-8])
     np.testing.assert_allclose([s[0] for s in seen], 2.5e-4 * f)
     np.testing.assert_allclose([s[1] for s in seen], 2.5e-4 * f)

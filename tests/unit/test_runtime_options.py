@@ -15,7 +15,8 @@ import pytest
 from trulyppo import settings, transport, wire
 from trulyppo.actor_settings import StandaloneOptions
 from trulyppo.errors import ConfigError
-from trulyppo_app.cli import _default_run_id, build_parser
+from trulyppo_app.api import default_run_id
+from trulyppo_app.cli import build_parser
 from trulyppo_learner.runtime_options import RuntimeOptions, runtime_options_from_args
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -284,7 +285,7 @@ def test_the_cli_refuses_exactly_the_ids_the_transport_refuses(
 
 @pytest.mark.parametrize("env_id", ["Hopper-v5", "ALE/Pong-v5", "ns:Env-v0", "é/..x" * 20, "-"])
 def test_generated_run_ids_follow_the_rule(env_id: str) -> None:
-    assert wire.is_valid_id(_default_run_id(env_id, "truly-ppo"))
+    assert wire.is_valid_id(default_run_id(env_id, "truly-ppo"))
 
 
 # --- each shared default is defined once ---------------------------------------------------------
