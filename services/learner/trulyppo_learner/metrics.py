@@ -27,7 +27,6 @@ import math
 import threading
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import numpy as np
@@ -94,66 +93,7 @@ from trulyppo_learner.metric_names import (
     VALUE_LOSS,
     WEIGHTS_PUBLISHED_TOTAL,
 )
-from trulyppo_learner.records import UpdateRecord
-
-
-def _opt_float(v: Any) -> float | None:
-    return None if v is None else float(v)
-
-
-@dataclass(frozen=True)
-class UpdateGauges:
-    """What one update sets on the per-update gauges; None leaves a gauge unchanged. The field
-    names are the updates.jsonl keys."""
-
-    ratio_max: float | None = None
-    ratio_min: float | None = None
-    ratio_mean: float | None = None
-    clip_fraction: float | None = None
-    kl_max: float | None = None
-    kl_mean: float | None = None
-    trust_region_fraction: float | None = None
-    not_improved_fraction: float | None = None
-    entropy: float | None = None
-    explained_variance: float | None = None
-    policy_loss: float | None = None
-    value_loss: float | None = None
-    beta: float | None = None
-    policy_version: float | None = None
-    mask_fraction: float | None = None
-    sps: float | None = None
-    episode_return_mean: float | None = None
-
-    @classmethod
-    def of(cls, record: UpdateRecord | Mapping[str, Any]) -> UpdateGauges:
-        if not isinstance(record, UpdateRecord):
-            # an updates.jsonl line as a dict (the documented Python API, external tooling)
-            return cls(**{f.name: _opt_float(record.get(f.name)) for f in fields(cls)})
-        run = cls(
-            beta=_opt_float(record.beta),
-            policy_version=float(record.policy_version),
-            sps=float(record.sps),
-            episode_return_mean=float(record.episode_return_mean),
-        )
-        if record.skipped:  # no statistics: those gauges keep the last update's values
-            return run
-        s = record.stats
-        return replace(
-            run,
-            ratio_max=s.ratio_max,
-            ratio_min=s.ratio_min,
-            ratio_mean=s.ratio_mean,
-            clip_fraction=s.clip_fraction,
-            kl_max=s.kl_max,
-            kl_mean=s.kl_mean,
-            trust_region_fraction=s.trust_region_fraction,
-            not_improved_fraction=s.not_improved_fraction,
-            entropy=s.entropy,
-            explained_variance=s.explained_variance,
-            policy_loss=s.policy_loss,
-            value_loss=s.value_loss,
-            mask_fraction=s.mask_fraction,
-        )
+from trulyppo_learner.records import UpdateGauges, UpdateRecord
 
 
 class LearnerMetrics:

@@ -25,10 +25,10 @@ import json
 import logging
 import math
 import shutil
-import signal
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Protocol
 
@@ -53,6 +53,7 @@ from trulyppo_learner.runlog import (
     RunLoggers,
     TensorBoardLogger,
 )
+from trulyppo_learner.stopping import CollectInterrupted, StopSignals
 
 log = logging.getLogger("trulyppo.learner")
 
@@ -228,66 +229,6 @@ class StopRequested(Exception):
         self.updates = updates
 
 
-class _StopSignals:
-    """SIGTERM and SIGINT stop the training loop cleanly. While collecting (``interruptible``)
-    the signal interrupts the wait at once (no learner state is half-updated there); during an
-    update it is honoured right after it. Only the main thread can install handlers; elsewhere
-    (a test's worker thread) this is inert."""
-
-    def __init__(self) -> None:
-        self.signum: int | None = None
-        self._interruptible = False
-        self._old: dict[int, Any] = {}
-
-    def __enter__(self) -> _StopSignals:
-        import threading
-
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                old = signal.signal(sig, self._handle)
-                self._old.setdefault(sig, old)
-        return self
-
-    def reinstall(self) -> None:
-        """Again, after something (Ray's core worker) installed handlers of its own."""
-        if self._old:
-            for sig in self._old:
-                signal.signal(sig, self._handle)
-
-    def __exit__(self, *exc: object) -> None:
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-
-    def _handle(self, signum: int, _frame: Any) -> None:
-        first = self.signum is None
-        self.signum = signum
-        if first:
-            log.warning("signal %d: stopping after the current step (final checkpoint)", signum)
-        if self._interruptible:
-            self._interruptible = False
-            raise _Interrupt
-
-    def collecting(self) -> _Interruptible:
-        return _Interruptible(self)
-
-
-class _Interrupt(Exception):
-    pass
-
-
-class _Interruptible:
-    def __init__(self, owner: _StopSignals) -> None:
-        self.owner = owner
-
-    def __enter__(self) -> None:
-        if self.owner.signum is not None:
-            raise _Interrupt
-        self.owner._interruptible = True
-
-    def __exit__(self, *exc: object) -> None:
-        self.owner._interruptible = False
-
-
 def train(
     cfg: TrainConfig,
     run_dir: Path,
@@ -317,60 +258,12 @@ def train(
         PolicyEvaluator(cfg.env_id, learner.spec, cfg.clip_actions) if cfg.eval_every else None
     )
     bar = Progress(cfg.total_steps, enabled=progress)
-    stop = _StopSignals()
+    stop = StopSignals()
+    loop = _Loop(cfg, run_dir, learner, runtime, runlog, evaluator, bar, stop, on_update)
     stopped = False
     try:
         stop.__enter__()
-        t_start = time.perf_counter()
-        # inside the try: a runtime that fails to start is still closed (its Zenoh session and
-        # threads would otherwise keep the process from exiting)
-        runtime.start(learner.weights_message())
-        stop.reinstall()  # ray.init replaces SIGTERM's handler with one that kills the process
-        t_prev = time.perf_counter()
-        log.info(
-            "training %s with %s: %d env steps, batch %d (%d envs x %d steps)",
-            cfg.env_id,
-            cfg.surrogate,
-            cfg.total_steps,
-            cfg.batch_size,
-            cfg.num_envs,
-            cfg.steps_per_env,
-        )
-        while learner.env_steps < cfg.total_steps and stop.signum is None:
-            t0 = time.perf_counter()
-            try:
-                with stop.collecting():
-                    chunks = runtime.collect(learner.version)
-            except _Interrupt:
-                break
-            collect_seconds = time.perf_counter() - t0
-            res = learner.train_on(chunks)
-            weights = learner.weights_message()
-            runtime.publish(weights)
-            eval_return, eval_seconds = _evaluate(evaluator, cfg, learner, weights, runlog)
-            now = time.perf_counter()
-            steps = sum(c.env_steps for c in chunks)
-            rec = UpdateRecord.from_update(
-                res,
-                eval_return=eval_return,
-                eval_seconds=eval_seconds,
-                wall_time=now - t_start,
-                sps=steps / max(now - t_prev, 1e-9),
-                collect_seconds=collect_seconds,
-                # sync: actors whose chunk this batch went without; restarts so far (this process)
-                actors_left_out=int(getattr(runtime, "left_out", 0)),
-                actor_restarts=int(getattr(runtime, "restarts", 0)),
-                batch_env_steps=steps,
-            )
-            t_prev = now
-            _log_update(runlog, rec, res, learner, on_update)
-            if cfg.checkpoint_every and learner.updates % cfg.checkpoint_every == 0:
-                runlog.sync()
-                checkpoint.save(run_dir, learner.updates, learner.state(), cfg.keep_checkpoints)
-            bar.update(learner.env_steps, rec.sps, rec.episode_return_mean)
-        # the end, or a stop between updates: the learner holds the last complete update
-        runlog.sync()
-        checkpoint.save(run_dir, learner.updates, learner.state(), cfg.keep_checkpoints)
+        loop.run()
         stopped = stop.signum is not None
     finally:
         stop.__exit__()
@@ -383,6 +276,84 @@ def train(
         assert stop.signum is not None
         raise StopRequested(stop.signum, learner.updates)
     return learner
+
+
+@dataclass
+class _Loop:
+    """collect -> update -> publish -> evaluate -> log -> checkpoint, until the step budget is
+    spent or a signal stops it between updates; the caller closes what it was given."""
+
+    cfg: TrainConfig
+    run_dir: Path
+    learner: Learner
+    runtime: Runtime
+    runlog: RunLogger
+    evaluator: PolicyEvaluator | None
+    bar: Progress
+    stop: StopSignals
+    on_update: Hook | None
+    t_start: float = 0.0
+    t_prev: float = 0.0
+
+    def run(self) -> None:
+        cfg, learner = self.cfg, self.learner
+        self.t_start = time.perf_counter()
+        # a runtime that fails to start is still closed by the caller (its Zenoh session and
+        # threads would otherwise keep the process from exiting)
+        self.runtime.start(learner.weights_message())
+        self.stop.reinstall()  # ray.init replaces SIGTERM's handler with one that kills us
+        self.t_prev = time.perf_counter()
+        log.info(
+            "training %s with %s: %d env steps, batch %d (%d envs x %d steps)",
+            cfg.env_id,
+            cfg.surrogate,
+            cfg.total_steps,
+            cfg.batch_size,
+            cfg.num_envs,
+            cfg.steps_per_env,
+        )
+        while learner.env_steps < cfg.total_steps and self.stop.signum is None:
+            if not self._update():
+                break
+        # the end, or a stop between updates: the learner holds the last complete update
+        self.runlog.sync()
+        checkpoint.save(self.run_dir, learner.updates, learner.state(), cfg.keep_checkpoints)
+
+    def _update(self) -> bool:
+        """One update; False when a signal interrupted the collection (nothing changed)."""
+        cfg, learner, runtime = self.cfg, self.learner, self.runtime
+        t0 = time.perf_counter()
+        try:
+            with self.stop.collecting():
+                chunks = runtime.collect(learner.version)
+        except CollectInterrupted:
+            return False
+        collect_seconds = time.perf_counter() - t0
+        res = learner.train_on(chunks)
+        weights = learner.weights_message()
+        runtime.publish(weights)
+        eval_return, eval_seconds = _evaluate(self.evaluator, cfg, learner, weights, self.runlog)
+        now = time.perf_counter()
+        steps = sum(c.env_steps for c in chunks)
+        rec = UpdateRecord.from_update(
+            res,
+            eval_return=eval_return,
+            eval_seconds=eval_seconds,
+            wall_time=now - self.t_start,
+            sps=steps / max(now - self.t_prev, 1e-9),
+            collect_seconds=collect_seconds,
+            # sync: actors whose chunk this batch went without; restarts so far (this process)
+            actors_left_out=int(getattr(runtime, "left_out", 0)),
+            actor_restarts=int(getattr(runtime, "restarts", 0)),
+            batch_env_steps=steps,
+        )
+        self.t_prev = now
+        _log_update(self.runlog, rec, res, learner, self.on_update)
+        if cfg.checkpoint_every and learner.updates % cfg.checkpoint_every == 0:
+            self.runlog.sync()
+            checkpoint.save(self.run_dir, learner.updates, learner.state(), cfg.keep_checkpoints)
+        self.bar.update(learner.env_steps, rec.sps, rec.episode_return_mean)
+        return True
 
 
 def _open_run_dir(
