@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -23,6 +24,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from trulyppo.config import build_config
 from trulyppo.errors import UserError
 from trulyppo_app.cli import main as cli_main
+from trulyppo_learner import run as run_module
 from trulyppo_learner import runlog
 from trulyppo_learner.evaluate import evaluate
 from trulyppo_learner.jsonl import JsonlError, read_jsonl
@@ -173,7 +175,7 @@ def test_reader_ignores_and_counts_a_torn_last_line(tmp_path: Path) -> None:
 def test_reader_refuses_a_bad_line_before_the_last(tmp_path: Path, bad: str) -> None:
     p = tmp_path / "episodes.jsonl"
     p.write_text(f'{{"a": 1}}\n{bad}\n{{"a": 3}}\n')
-    with pytest.raises(JsonlError, match=rf"{p}:2: "):
+    with pytest.raises(JsonlError, match=re.escape(f"{p}:2: ")):
         read_jsonl(p)
 
 
@@ -181,6 +183,26 @@ def test_reader_missing_file(tmp_path: Path) -> None:
     assert read_jsonl(tmp_path / "none.jsonl", missing_ok=True).records == []
     with pytest.raises(FileNotFoundError):
         read_jsonl(tmp_path / "none.jsonl")
+
+
+def test_resume_cuts_the_logs_back_and_drops_a_torn_line(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    ups = [json.dumps({"update": u, "env_steps": 10 * u}) for u in (1, 2, 3)]
+    (tmp_path / "updates.jsonl").write_text("\n".join(ups) + '\n{"update": 4, "env_')
+    eps = [json.dumps({"env_steps": s, "return": 1.5, "length": 5}) for s in (5, 20, 25)]
+    (tmp_path / "episodes.jsonl").write_text("\n".join(eps) + "\n")
+    with caplog.at_level("WARNING", logger="trulyppo.learner"):
+        run_module._truncate_logs(tmp_path, 2, 20)  # the checkpoint: update 2, 20 env steps
+    assert (tmp_path / "updates.jsonl").read_text() == ups[0] + "\n" + ups[1] + "\n"
+    assert (tmp_path / "episodes.jsonl").read_text() == eps[0] + "\n" + eps[1] + "\n"
+    assert "torn last line" in caplog.text
+
+
+def test_resume_refuses_a_corrupt_line_before_the_last(tmp_path: Path) -> None:
+    (tmp_path / "updates.jsonl").write_text('{"update": 1}\n{"upd\n{"update": 3}\n')
+    with pytest.raises(JsonlError, match=r"updates\.jsonl:2: "):
+        run_module._truncate_logs(tmp_path, 3, 30)
 
 
 # --- video --------------------------------------------------------------------------------------
