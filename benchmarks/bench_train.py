@@ -620,7 +620,7 @@ LEARNER_CATEGORIES: list[tuple[str, tuple[str, ...]]] = [
     ("normaliser update", ("RunningMeanStd.update (",)),
     ("weights snapshot + encode", ("weights_message (", "encode_weights (")),
     ("weights publish", ("WeightsBroadcaster.publish (",)),
-    ("run log", ("RunLog.write (",)),
+    ("run log", ("RunLoggers.log_update (",)),
 ]
 
 

@@ -318,6 +318,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         "metrics_port": args.metrics_port,
         "metrics_host": args.metrics_host,
         "run_key": key,
+        # a resumed run keeps writing TensorBoard events where it is told to (a resume marker
+        # there drops the points logged after the checkpoint)
+        "tensorboard": args.tensorboard,
     }
     run_dir = args.resume
     try:
@@ -332,7 +335,6 @@ def cmd_train(args: argparse.Namespace) -> int:
                 run_dir=run_dir,
                 run_id=run_id,
                 overwrite=args.overwrite,
-                tensorboard=args.tensorboard,
                 **common,
             )
     except StopRequested as e:

@@ -20,10 +20,11 @@ from trulyppo import settings
 from trulyppo.errors import ConfigError
 from trulyppo.settings import setting
 from trulyppo.transport_defaults import DEFAULT_ENDPOINT, DEFAULT_MAX_MESSAGE_BYTES
+from trulyppo_learner.metric_names import DEFAULT_PORT
 
 DEFAULT_LISTEN = DEFAULT_ENDPOINT
-#: the learner's Prometheus /metrics port
-DEFAULT_METRICS_PORT = 9464
+#: the learner's Prometheus /metrics port (the metrics contract's, docs/metrics.md)
+DEFAULT_METRICS_PORT = DEFAULT_PORT
 MIB = 1 << 20
 #: argument-group titles of ``trulyppo train --help``, by the ``group`` of a field
 GROUPS = {
