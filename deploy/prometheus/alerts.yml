@@ -1,5 +1,5 @@
 # Alert rules for the trulyppo learner. Every expression uses only names the learner exports
-# (src/trulyppo/metrics.py); the rationale for each threshold is in docs/metrics.md.
+# (services/learner/trulyppo_learner/metric_names.py); the rationale for each threshold is in docs/metrics.md.
 groups:
   - name: trulyppo
     rules:
