@@ -460,6 +460,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(
         level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
+    # PyOpenGL logs a line at INFO on import when MUJOCO_GL=egl/osmesa (headless servers): not
+    # ours to show, and it would break the one-line error contract
+    logging.getLogger("OpenGL").setLevel(max(logging.WARNING, logging.getLevelName(args.log_level)))
     code = EXIT_FAILURE
     try:
         code = COMMANDS[args.command](args)

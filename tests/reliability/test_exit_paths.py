@@ -83,6 +83,9 @@ def test_a_local_run_works_beside_a_running_cluster(cluster_beside: str, tmp_pat
           f"{time.monotonic() - t0:.1f} s, exit 0")  # fmt: skip
 
 
+# the same isolation as the run beside a live cluster above (a private runtime that ignores
+# what ray_current_cluster points at), with the cluster gone: the slow tier (~25 s, CI time)
+@pytest.mark.slow
 def test_a_local_run_works_after_a_stale_cluster_file(tmp_path: Path) -> None:
     """A head killed without `ray stop` leaves ray_current_cluster behind, pointing nowhere."""
     marker = Path("/tmp/ray/ray_current_cluster")

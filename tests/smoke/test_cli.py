@@ -1,34 +1,29 @@
-"""The real ``trulyppo`` console entry point, as a subprocess: bad input is one line, no traceback.
+"""The ``trulyppo`` command's contract on bad input: one line, no traceback.
 
 Every bad invocation must exit non-zero with exactly one line on stderr that starts with
-``trulyppo: error:`` (cli.py's contract), and print no traceback.
+``trulyppo: error:`` (cli.py's contract), and print no traceback. Each case runs ``main()`` in
+this process (the same code as the console script: parser, config layering, the error
+handler); and one case of each kind also runs as the real entry point in a fresh interpreter
+(``python -m trulyppo_app.cli``), which is what sees import-time output and the exit status:
+``test_the_real_entry_point_fails_in_one_line_too`` runs one case of each kind that way (a fresh
+interpreter costs ~4 s of imports, so not every case pays it: CI time).
 """
 
 from __future__ import annotations
 
-import os
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from tests.cli_runner import run_in_process, run_process
 
 ERROR_PREFIX = "trulyppo: error:"
 NO_METRICS = ("--metrics-port", "0")
 
 
-def run_cli(*args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess[str]:
-    """``python -m trulyppo_app.cli ARGS`` (what the ``trulyppo`` console script runs)."""
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
-    return subprocess.run(
-        [sys.executable, "-m", "trulyppo_app.cli", *args],
-        cwd=cwd,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        check=False,
-    )
+#: every case below runs in-process; test_the_real_entry_point_fails_in_one_line_too repeats
+#: one case of each kind as a real process
+run_cli = run_in_process
 
 
 def assert_one_line_error(proc: subprocess.CompletedProcess[str], needle: str = "") -> str:
@@ -158,7 +153,7 @@ def test_resume_with_corrupt_checkpoint(tmp_path: Path):
     ck = tmp_path / "run" / "checkpoints"
     ck.mkdir(parents=True)
     (ck / "ckpt-00000001.pt").write_bytes(b"not a checkpoint")
-    proc = run_cli(
+    proc = run_process(
         "train", "--resume", str(tmp_path / "run"), "--no-progress", *NO_METRICS, cwd=tmp_path
     )
     # the loader logs a WARNING per unusable file first (its text may span lines: it quotes
@@ -217,3 +212,37 @@ def test_learner_run_key_file_must_be_usable(train_args: list[str], tmp_path: Pa
     proc = run_cli(*train_args, "--runtime", "ray", "--run-key-file", str(tmp_path / "k"),
                    cwd=tmp_path)  # fmt: skip
     assert_one_line_error(proc, "a run key is at least 32 bytes")
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        pytest.param(["train", "--no-such-flag"], "--no-such-flag", id="argparse"),
+        pytest.param(["train", "--env", "NoSuchEnv-v0", *NO_METRICS], "NoSuchEnv-v0", id="env"),
+        pytest.param(["train", "--run-id", "bad id", *NO_METRICS], "run id", id="run-id"),
+        pytest.param(["eval", "--run-dir", "nope"], "checkpoint", id="eval"),
+        pytest.param(
+            ["actor", "--connect", "tcp/127.0.0.1:1", "--run-id", "r", "--env", "Hopper-v5"],
+            "--run-key-file is required",
+            id="actor",
+        ),
+    ],
+)
+def test_the_real_entry_point_fails_in_one_line_too(
+    tmp_path: Path, args: list[str], needle: str
+) -> None:
+    """The console script in a fresh interpreter: nothing printed at import (a library's log
+    line, a warning) may add a line, and the exit status is the process's."""
+    proc = run_process(*args, cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    assert_one_line_error(proc, needle)
+
+
+def test_the_real_entry_point_yaml_error_and_help(tmp_path: Path) -> None:
+    (tmp_path / "c.yaml").write_text("epochs: [1\n")
+    proc = run_process("train", "--config", str(tmp_path / "c.yaml"), *NO_METRICS, cwd=tmp_path)
+    assert_one_line_error(proc, "not valid YAML")
+    proc = run_process("--help", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == ""
+    assert "train" in proc.stdout

@@ -206,6 +206,14 @@ def test_resume_refuses_a_corrupt_line_before_the_last(tmp_path: Path) -> None:
 
 
 # --- video --------------------------------------------------------------------------------------
+@pytest.fixture(autouse=True)
+def _gl_env_restored(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Rendering selects MUJOCO_GL/PYOPENGL_PLATFORM in os.environ; undone after each test, so
+    the CLI subprocesses of later tests do not inherit EGL (and PyOpenGL's log line)."""
+    for var in ("MUJOCO_GL", "PYOPENGL_PLATFORM"):
+        monkeypatch.delenv(var, raising=False)
+
+
 def _decode(path: Path) -> tuple[dict[str, Any], list[np.ndarray]]:
     frames = imageio_ffmpeg.read_frames(str(path))
     meta = next(frames)

@@ -4,10 +4,10 @@ flags, field by field, and one-line errors for bad values in each layer."""
 from __future__ import annotations
 
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from tests.cli_runner import run_in_process
 
 from trulyppo_app.cli import build_parser, config_from_args
 
@@ -47,16 +47,12 @@ def test_each_layer_overrides_the_one_below(tmp_path: Path, monkeypatch: pytest.
 
 
 def _run(args: list[str], env: dict[str, str], cwd: Path) -> subprocess.CompletedProcess[str]:
+    """``trulyppo train ARGS`` in-process with exactly ``env`` as its TRULYPPO_* variables (the
+    real entry point's one-line errors: tests/smoke/test_cli.py)."""
     import os
 
-    return subprocess.run(
-        [sys.executable, "-m", "trulyppo_app.cli", "train", *args],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=cwd,
-        env={**{k: v for k, v in os.environ.items() if not k.startswith("TRULYPPO_")}, **env},
-    )
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("TRULYPPO_")}
+    return run_in_process("train", *args, cwd=cwd, env={**clean, **env})
 
 
 @pytest.mark.parametrize(
