@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import logging
 import os
 import subprocess
 import sys
@@ -42,6 +43,14 @@ def run_in_process(
     old = Path.cwd()
     linger = cli._exit_if_threads_linger
     cli._exit_if_threads_linger = lambda code: None  # pytest's own threads are not the command's
+    # what main()'s logging.basicConfig gives a fresh process (a no-op under pytest, whose
+    # handlers are already on the root logger): log lines on stderr, INFO and up
+    handler = logging.StreamHandler(err)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    old_level = root.level
+    root.addHandler(handler)
+    root.setLevel(logging.INFO)
     os.chdir(cwd)
     try:
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
@@ -50,6 +59,8 @@ def run_in_process(
             except SystemExit as e:
                 code = e.code if isinstance(e.code, int) else 1
     finally:
+        root.removeHandler(handler)
+        root.setLevel(old_level)
         os.chdir(old)
         cli._exit_if_threads_linger = linger
         os.environ.clear()

@@ -55,7 +55,8 @@ def _assert_not_stitched(rec: H.Recorder, actor_id: str, cfg: Any, env_index: in
             np.testing.assert_array_equal(c.first_obs[0], first)
 
 
-@pytest.mark.parametrize("mode", ["sync", "async"])
+# async recovers through the same supervisor (tests/unit/test_supervisor.py): the slow tier
+@pytest.mark.parametrize("mode", ["sync", pytest.param("async", marks=pytest.mark.slow)])
 def test_sigkill_actor_mid_run(ray_runtime: None, tmp_path: Path, mode: str) -> None:
     run_id = f"kill-actor-{mode}"
     # sync: a fixed budget (every batch waits for the restarted actor or counts it out); async

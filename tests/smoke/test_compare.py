@@ -117,6 +117,10 @@ def test_tiny_grid_report_and_rerun_skips_finished(tmp_path: Path) -> None:
     assert {run: (run / "updates.jsonl").stat().st_mtime_ns for run in runs} == stamps
 
 
+#: long enough to be stopped after update 6, short enough to finish on resume (CI time)
+UPDATES = 14
+
+
 def test_stopped_grid_resumes_without_gap_or_duplicate(tmp_path: Path) -> None:
     out = tmp_path / "grid"
     args = [
@@ -125,7 +129,7 @@ def test_stopped_grid_resumes_without_gap_or_duplicate(tmp_path: Path) -> None:
         "--seeds",
         "1",
         "--total-steps",
-        str(24 * 2048),
+        str(UPDATES * 2048),
         "--set",
         "checkpoint_every=2",
     ]
@@ -158,7 +162,7 @@ def test_stopped_grid_resumes_without_gap_or_duplicate(tmp_path: Path) -> None:
     assert proc.returncode == 130
     assert not (run / C.DONE_FILE).exists()
     stopped_at = C.last_env_steps(run)
-    assert stopped_at < 24 * 2048
+    assert stopped_at < UPDATES * 2048
     time.sleep(1.0)  # the run's process is gone: its log does not grow any more
     assert C.last_env_steps(run) == stopped_at
 
@@ -167,11 +171,11 @@ def test_stopped_grid_resumes_without_gap_or_duplicate(tmp_path: Path) -> None:
     assert "resuming at" in r.stdout
     assert (run / C.DONE_FILE).exists()
     ups = _records(run / "updates.jsonl")
-    assert [u["update"] for u in ups] == list(range(1, 25))
-    assert [u["env_steps"] for u in ups] == [2048 * k for k in range(1, 25)]
-    assert [e["update"] for e in _records(run / "evals.jsonl")] == list(range(1, 25))
+    assert [u["update"] for u in ups] == list(range(1, UPDATES + 1))
+    assert [u["env_steps"] for u in ups] == [2048 * k for k in range(1, UPDATES + 1)]
+    assert [e["update"] for e in _records(run / "evals.jsonl")] == list(range(1, UPDATES + 1))
     eps = [e["env_steps"] for e in _records(run / "episodes.jsonl")]
-    # in order; ~244 episodes of 200 steps (2 envs x 24 x 1024 steps), the ones cut by the stop
-    # (their env restarts on resume) missing, none twice
+    # in order; 142 episodes of 200 steps (2 envs x 71 in 14 x 1024 steps), the ones cut by the
+    # stop (their env restarts on resume) missing, none twice
     assert eps == sorted(eps)
-    assert 230 <= len(eps) <= 244
+    assert 132 <= len(eps) <= 142

@@ -10,8 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
+from tests.cli_runner import run_in_process
 from tests.conftest import free_port
-from tests.smoke.test_train_inprocess import SMALL, read_jsonl, train_cli, without_timing
+from tests.smoke.test_train_inprocess import SMALL, read_jsonl, without_timing
 
 from trulyppo.config import build_config
 from trulyppo.envs import make_env
@@ -38,10 +39,14 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         "none": [],
     }.items():
         out[name] = base / name
-        train_cli(
-            out[name], "--env", "Hopper-v5", "--total-steps", str(STEPS), "--seed", "5",
-            *SMALL, *extra,
+        # the command's own main() in this process: the same runs as `trulyppo train` (its
+        # determinism as a process is test_train_inprocess's), without 4 s of start-up each
+        res = run_in_process(
+            "train", "--runtime", "inprocess", "--no-progress", "--metrics-port", "0",
+            "--run-dir", str(out[name]), "--env", "Hopper-v5", "--total-steps", str(STEPS),
+            "--seed", "5", *SMALL, *extra, cwd=base,
         )  # fmt: skip
+        assert res.returncode == 0, res.stderr
     return out
 
 

@@ -7,10 +7,10 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from tests.cli_runner import run_in_process
 
 from trulyppo_learner import checkpoint
 
@@ -20,13 +20,9 @@ BASE = ["train", "--env", "Pendulum-v1", "--runtime", "inprocess", "--no-progres
 
 
 def cli(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "trulyppo_app.cli", *args],
-        cwd=cwd,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    """The command's main() in this process (the run-directory rules live in it, not in the
+    interpreter around it; tests/smoke/test_cli.py runs the real entry point)."""
+    return run_in_process(*args, cwd=cwd)
 
 
 def _uuid(run: Path) -> str:
