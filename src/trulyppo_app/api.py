@@ -27,14 +27,13 @@ import numpy as np
 from trulyppo import runkey
 from trulyppo.config import TrainConfig, build_config
 from trulyppo.errors import ConfigError, UserError
-from trulyppo.normalize import CLIP, EPS
+from trulyppo.normalize import normalize_obs
 from trulyppo.policy import NumpyPolicy
 from trulyppo.wire import ID_RULE, id_part, is_valid_id
 from trulyppo_learner import checkpoint
 from trulyppo_learner.evaluate import EvalResult, evaluate, load_policy
 from trulyppo_learner.jsonl import read_records
 from trulyppo_learner.run import (
-    CONFIG_FILE,
     EPISODES_FILE,
     EVALS_FILE,
     UPDATES_FILE,
@@ -84,10 +83,9 @@ class Policy:
         self.spec = net.spec
         self.version = version
         self._low, self._high = action_low, action_high
-        self._mean = self._denom = None
-        if obs_norm:
-            self._mean = np.asarray(obs_norm["mean"], np.float64)
-            self._denom = np.sqrt(np.asarray(obs_norm["var"], np.float64) + EPS)
+        self._obs_norm = (
+            {k: np.asarray(obs_norm[k], np.float64) for k in ("mean", "var")} if obs_norm else None
+        )
 
     @classmethod
     def from_run_dir(cls, run_dir: str | Path) -> Policy:
@@ -104,9 +102,7 @@ class Policy:
     def normalize(self, obs: np.ndarray) -> np.ndarray:
         """Raw observations -> what the network saw in training (``normalize_obs``)."""
         x = np.asarray(obs, np.float64)
-        if self._mean is None or self._denom is None:
-            return x
-        return np.clip((x - self._mean) / self._denom, -CLIP, CLIP)
+        return x if self._obs_norm is None else normalize_obs(x, self._obs_norm)
 
     def predict(
         self,
@@ -321,7 +317,6 @@ def _runtime(
 
 
 __all__ = [
-    "CONFIG_FILE",
     "Policy",
     "Run",
     "RunSummary",
