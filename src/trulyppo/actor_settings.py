@@ -14,7 +14,7 @@ from typing import Any
 
 from trulyppo import settings, wire
 from trulyppo.config import TrainConfig
-from trulyppo.envs import probe_env
+from trulyppo.envs import policy_spec_for, probe_env
 from trulyppo.errors import ConfigError
 from trulyppo.policy import PolicySpec
 from trulyppo.settings import setting
@@ -53,10 +53,17 @@ class ActorSettings:
     #: this actor's own signing key as hex (a Ray slot's, issued by the learner); empty: the
     #: standalone actor's key derived from the run key and the actor id
     actor_key: str = ""
+    #: image observations' frame shape [C, H, W] (the CNN policy); () for vectors
+    obs_shape: tuple[int, ...] = ()
 
     def spec(self) -> PolicySpec:
         return PolicySpec(
-            self.obs_dim, self.action_kind, self.act_dim, tuple(self.hidden), self.init_log_std
+            self.obs_dim,
+            self.action_kind,
+            self.act_dim,
+            tuple(self.hidden),
+            self.init_log_std,
+            obs_shape=tuple(self.obs_shape),
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -67,6 +74,7 @@ class ActorSettings:
         kw = dict(d)
         kw["env_ids"] = tuple(int(i) for i in kw["env_ids"])
         kw["hidden"] = tuple(int(h) for h in kw["hidden"])
+        kw["obs_shape"] = tuple(int(n) for n in kw.get("obs_shape", ()))
         return cls(**kw)
 
     @classmethod
@@ -99,6 +107,7 @@ class ActorSettings:
             clip_actions=cfg.clip_actions,
             run_key=run_key.hex(),
             actor_key="" if actor_key is None else actor_key.hex(),
+            obs_shape=policy_spec_for(info, cfg.hidden, cfg.init_log_std).obs_shape,
         )
 
 

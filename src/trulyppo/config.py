@@ -21,11 +21,12 @@ from trulyppo.settings import RUNTIME_SECTION, check_types, read_yaml, setting
 from trulyppo.surrogates import DEFAULTS as SURROGATE_DEFAULTS
 from trulyppo.surrogates import SURROGATES, make_surrogate
 
-PRESETS = ("auto", "mujoco", "discrete")
+PRESETS = ("auto", "mujoco", "discrete", "atari")
 RUNTIMES = ("ray", "inprocess")
 MODES = ("sync", "async")
 ENGINES = ("fast", "autograd")
 DTYPES = ("float32", "float64")
+DEVICES = ("auto", "cpu", "cuda")
 
 
 #: a documented field: its flag, TRULYPPO_* variable and YAML key come from trulyppo.settings
@@ -48,7 +49,10 @@ class TrainConfig:
         {},
         "surrogate parameters (epsilon, alpha, delta, beta, kl_target); unset ones take the preset",
     )
-    preset: str = _f("auto", "hyperparameter preset: auto (by action space), mujoco or discrete")
+    preset: str = _f(
+        "auto",
+        "hyperparameter preset: auto (by observation and action space), mujoco, discrete or atari",
+    )
     total_steps: int = _f(1_000_000, "environment steps to train for")
     seed: int = _f(0, "seed of envs (seed + global env index), networks and minibatch order")
     # --- batch layout ------------------------------------------------------------------------
@@ -94,6 +98,11 @@ class TrainConfig:
     )
     engine: str = _f("fast", "update engine: fast (hand-written backward) or autograd (reference)")
     dtype: str = _f("float32", "floating-point type of the networks and the update")
+    device: str = _f(
+        "auto",
+        "where the learner's update runs: auto (CUDA if torch sees a GPU and the engine is "
+        "autograd, else cpu), cpu or cuda; actors always run on the CPU",
+    )
     # --- runtime -----------------------------------------------------------------------------
     runtime: str = _f("ray", "ray (actors in Ray processes, Zenoh transport) or inprocess")
     mode: str = _f("sync", "sync (paper-faithful, on-policy) or async (actors never wait)")
@@ -115,6 +124,9 @@ class TrainConfig:
         _choice("mode", self.mode, MODES)
         _choice("engine", self.engine, ENGINES)
         _choice("dtype", self.dtype, DTYPES)
+        _choice("device", self.device, DEVICES)
+        if self.device == "cuda" and self.engine != "autograd":
+            raise ConfigError("device cuda needs engine autograd (the fast engine is CPU-only)")
         try:
             make_surrogate(self.surrogate, **self.surrogate_params)
         except (ValueError, TypeError) as e:
@@ -297,13 +309,35 @@ def _task_family(env_id: str) -> str:
     return env_id.split("/")[-1].split("-")[0]
 
 
-def preset_values(env_id: str, surrogate: str, preset: str, discrete: bool) -> dict[str, Any]:
+#: the paper's Atari setting proper: DISCRETE_PRESET (one definition of its hyperparameters and
+#: surrogate values) on image frames, plus what frames need: the CNN trains with the torch
+#: engine, frames are scaled by 1/255 in the network (no running normalisation) and rewards
+#: are clipped to their sign by the env (no return scaling), as in the baselines' Atari runs
+ATARI_PRESET: dict[str, Any] = {
+    **DISCRETE_PRESET,
+    "total_steps": 10_000_000,
+    "engine": "autograd",
+    "normalize_obs": False,
+    "normalize_reward": False,
+}
+
+
+def preset_kind(preset: str, discrete: bool, image: bool = False) -> str:
+    """The preset ``auto`` stands for: atari for image frames, discrete, else mujoco."""
+    if preset != "auto":
+        return preset
+    return "atari" if image else ("discrete" if discrete else "mujoco")
+
+
+def preset_values(
+    env_id: str, surrogate: str, preset: str, discrete: bool, image: bool = False
+) -> dict[str, Any]:
     """Field values of the preset for this env and surrogate (before YAML and flags)."""
-    kind = preset if preset != "auto" else ("discrete" if discrete else "mujoco")
+    kind = preset_kind(preset, discrete, image)
     values: dict[str, Any] = {}
     params: dict[str, float] = dict(SURROGATE_DEFAULTS.get(surrogate, {}))
-    if kind == "discrete":
-        values.update(DISCRETE_PRESET)
+    if kind in ("discrete", "atari"):
+        values.update(ATARI_PRESET if kind == "atari" else DISCRETE_PRESET)
         params.update(DISCRETE_SURROGATE_OVERRIDES.get(surrogate, {}))
     else:
         fam = _task_family(env_id)
@@ -317,8 +351,10 @@ def build_config(
     overrides: Mapping[str, Any],
     yaml_path: Path | None = None,
     discrete: bool | None = None,
+    image: bool = False,
 ) -> TrainConfig:
-    """preset < YAML < overrides. ``discrete`` tells the preset the action space (None: probe)."""
+    """preset < YAML < overrides. ``discrete`` (and ``image``: frame observations) tell the
+    preset the spaces (``discrete`` None: probe the env for both)."""
     data: dict[str, Any] = {}
     if yaml_path is not None:
         data.update(read_yaml(Path(yaml_path)))
@@ -343,13 +379,31 @@ def build_config(
     if discrete is None:
         from trulyppo.envs import probe_env
 
-        discrete = probe_env(env_id).action_kind == "discrete"
-    base = preset_values(env_id, surrogate, preset, discrete)
+        info = probe_env(env_id)
+        discrete, image = info.action_kind == "discrete", info.is_image
+    base = preset_values(env_id, surrogate, preset, discrete, image)
     # a param the surrogate doesn't take (YAML/flags) is still an error, from make_surrogate
     base_params = base.pop("surrogate_params")
     merged = {**base, **data}
     merged["surrogate_params"] = {**base_params, **sp}
-    return TrainConfig.from_mapping(merged)
+    cfg = TrainConfig.from_mapping(merged)
+    if image:
+        _check_image_config(cfg)
+    return cfg
+
+
+def _check_image_config(cfg: TrainConfig) -> None:
+    """What the CNN path cannot do, refused here rather than failing in an actor."""
+    if cfg.engine != "autograd":
+        raise ConfigError(
+            f"{cfg.env_id} has image observations: the CNN trains with engine autograd "
+            f"(got {cfg.engine}; the fast engine is written for the MLPs)"
+        )
+    if cfg.normalize_obs:
+        raise ConfigError(
+            f"{cfg.env_id} has image observations: the CNN scales frames by 1/255, so "
+            "normalize_obs must be false"
+        )
 
 
 def with_changes(cfg: TrainConfig, **changes: Any) -> TrainConfig:

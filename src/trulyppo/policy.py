@@ -1,8 +1,11 @@
 """Policy and value networks (docs/algorithm.md "The update").
 
-Separate policy and value MLPs (2 x 64 tanh by default), orthogonal init with gain sqrt(2) on the
-hidden layers, 0.01 on the policy head and 1.0 on the value head, zero biases; a
-state-independent log-std for Box actions (initial 0, HalfCheetah -1.34), logits for Discrete.
+Vector observations: separate policy and value MLPs (2 x 64 tanh by default), orthogonal init
+with gain sqrt(2) on the hidden layers, 0.01 on the policy head and 1.0 on the value head, zero
+biases; a state-independent log-std for Box actions (initial 0, HalfCheetah -1.34), logits for
+Discrete. Image observations (uint8 frames, Atari): the Nature CNN (3 conv + 512 fc, ReLU) as a
+trunk shared by a categorical policy head and a value head, the same orthogonal init as the
+baselines' Atari policy; frames are scaled by 1/255 inside the network.
 
 All parameters live in ONE flat buffer (``ActorCritic.flat``): the torch module's parameters are
 views into it, so the hand-written numpy update (``trulyppo.update``), the autograd reference
@@ -43,6 +46,8 @@ class PolicySpec:
     hidden: tuple[int, ...] = (64, 64)
     #: initial log-std of the Gaussian policy
     init_log_std: float = 0.0
+    #: image observations [C, H, W] (uint8): the Nature CNN; () = vector observations, the MLPs
+    obs_shape: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if self.action_kind not in (BOX, DISCRETE):
@@ -51,6 +56,18 @@ class PolicySpec:
             raise ValueError("obs_dim and act_dim must be positive")
         if not self.hidden or any(h <= 0 for h in self.hidden):
             raise ValueError(f"hidden sizes must be positive, got {self.hidden}")
+        if self.obs_shape:
+            if len(self.obs_shape) != 3 or math.prod(self.obs_shape) != self.obs_dim:
+                raise ValueError(f"obs_shape must be [C, H, W] of obs_dim, got {self.obs_shape}")
+            if self.is_box:
+                raise ValueError("the CNN policy takes Discrete actions only")
+            if min(cnn_out_hw(self.obs_shape[1:])) < 1:
+                raise ValueError(f"frames of {self.obs_shape} are too small for the Nature CNN")
+
+    @property
+    def is_cnn(self) -> bool:
+        """Image observations through the Nature CNN (else vectors through the MLPs)."""
+        return bool(self.obs_shape)
 
     @property
     def dist_param_dim(self) -> int:
@@ -65,6 +82,20 @@ class PolicySpec:
         """Name -> shape of every parameter (``ActorCritic.numpy_state()``'s keys): the exact
         shape of weights an actor may install."""
         out: dict[str, tuple[int, ...]] = {}
+        if self.is_cnn:
+            c_in = self.obs_shape[0]
+            for i, (c_out, k, _stride) in zip(CNN_CONV_SLOTS, CNN_CONVS, strict=True):
+                out[f"trunk.{i}.weight"] = (c_out, c_in, k, k)
+                out[f"trunk.{i}.bias"] = (c_out,)
+                c_in = c_out
+            h, w = cnn_out_hw(self.obs_shape[1:])
+            out[f"trunk.{CNN_FC_SLOT}.weight"] = (CNN_HIDDEN, c_in * h * w)
+            out[f"trunk.{CNN_FC_SLOT}.bias"] = (CNN_HIDDEN,)
+            out["pi.weight"] = (self.act_dim, CNN_HIDDEN)
+            out["pi.bias"] = (self.act_dim,)
+            out["v.weight"] = (1, CNN_HIDDEN)
+            out["v.bias"] = (1,)
+            return out
         for prefix, n_out in (("pi", self.act_dim), ("v", 1)):
             sizes = [self.obs_dim, *self.hidden, n_out]
             for i in range(len(sizes) - 1):
@@ -91,6 +122,34 @@ class PolicySpec:
                 raise ValueError(f"weights {name} are not finite floats")
 
 
+#: the Nature CNN (Mnih et al. 2015), as the baselines' Atari policy: (channels, kernel, stride)
+CNN_CONVS: tuple[tuple[int, int, int], ...] = ((32, 8, 4), (64, 4, 2), (64, 3, 1))
+#: width of the fully connected layer the policy and value heads share
+CNN_HIDDEN = 512
+#: nn.Sequential slots of the trunk's conv layers and its Linear (ReLUs and a Flatten between)
+CNN_CONV_SLOTS = (0, 2, 4)
+CNN_FC_SLOT = 7
+
+
+def cnn_out_hw(hw: tuple[int, ...]) -> tuple[int, int]:
+    """Height and width after the three unpadded convolutions (84 x 84 -> 7 x 7)."""
+    h, w = hw
+    for _c, k, s in CNN_CONVS:
+        h, w = (h - k) // s + 1, (w - k) // s + 1
+    return h, w
+
+
+def _nature_cnn(spec: PolicySpec) -> nn.Sequential:
+    c_in = spec.obs_shape[0]
+    layers: list[nn.Module] = []
+    for c_out, k, s in CNN_CONVS:
+        layers += [nn.Conv2d(c_in, c_out, k, stride=s), nn.ReLU()]
+        c_in = c_out
+    h, w = cnn_out_hw(spec.obs_shape[1:])
+    layers += [nn.Flatten(), nn.Linear(c_in * h * w, CNN_HIDDEN), nn.ReLU()]
+    return nn.Sequential(*layers)
+
+
 def _mlp(sizes: list[int]) -> nn.Sequential:
     layers: list[nn.Module] = []
     for i in range(len(sizes) - 1):
@@ -109,23 +168,40 @@ def _orthogonal_init(mlp: nn.Sequential, head_gain: float, generator: torch.Gene
 
 
 class ActorCritic(nn.Module):
-    """Policy MLP + value MLP (+ log-std), parameters stored in one flat buffer."""
+    """Policy MLP + value MLP (+ log-std), or CNN trunk + policy and value heads; parameters
+    stored in one flat buffer."""
+
+    pi: nn.Module
+    v: nn.Module
 
     def __init__(self, spec: PolicySpec, seed: int = 0, dtype: torch.dtype = torch.float32):
         super().__init__()
         self.spec = spec
-        self.pi = _mlp([spec.obs_dim, *spec.hidden, spec.act_dim])
-        self.v = _mlp([spec.obs_dim, *spec.hidden, 1])
-        # initialise in float64 whatever the target dtype: a float64 model then starts exactly
-        # orthogonal (and at log_std -1.34, not its float32 rounding); float32 rounds once
-        self.to(torch.float64)
-        if spec.is_box:
-            self.log_std = nn.Parameter(
-                torch.full((spec.act_dim,), float(spec.init_log_std), dtype=torch.float64)
-            )
         generator = torch.Generator().manual_seed(seed)
-        _orthogonal_init(self.pi, 0.01, generator)
-        _orthogonal_init(self.v, 1.0, generator)
+        if spec.is_cnn:
+            self.trunk = _nature_cnn(spec)
+            self.pi = nn.Linear(CNN_HIDDEN, spec.act_dim)
+            self.v = nn.Linear(CNN_HIDDEN, 1)
+            self.to(torch.float64)
+            layers = [m for m in self.trunk if isinstance(m, nn.Conv2d | nn.Linear)]
+            for layer, gain in [*((m, math.sqrt(2.0)) for m in layers), (self.pi, 0.01)]:
+                nn.init.orthogonal_(layer.weight, gain=gain, generator=generator)
+                nn.init.zeros_(layer.bias)  # type: ignore[arg-type]
+            nn.init.orthogonal_(self.v.weight, gain=1.0, generator=generator)
+            nn.init.zeros_(self.v.bias)
+        else:
+            self.pi = _mlp([spec.obs_dim, *spec.hidden, spec.act_dim])
+            self.v = _mlp([spec.obs_dim, *spec.hidden, 1])
+            # initialise in float64 whatever the target dtype: a float64 model then starts
+            # exactly orthogonal (and at log_std -1.34, not its float32 rounding)
+            self.to(torch.float64)
+            if spec.is_box:
+                self.log_std = nn.Parameter(
+                    torch.full((spec.act_dim,), float(spec.init_log_std), dtype=torch.float64)
+                )
+            for mlp, head_gain in ((self.pi, 0.01), (self.v, 1.0)):
+                if isinstance(mlp, nn.Sequential):
+                    _orthogonal_init(mlp, head_gain, generator)
         self.to(dtype)
         # Re-home every parameter into one contiguous buffer (see module docstring).
         params = list(self.named_parameters())
@@ -169,15 +245,33 @@ class ActorCritic(nn.Module):
                 raise ValueError(f"parameter {name}: shape {arr.shape}, expected {shape}")
             flat[off : off + arr.size] = arr.reshape(-1)
 
-    # --- torch forward, used by the autograd reference update and by tests -------------------
+    # --- torch forward: the autograd update, the CNN's inference, tests ----------------------
+    def features(self, obs: torch.Tensor) -> torch.Tensor:
+        """The CNN trunk on frames [N, C*H*W] or [N, C, H, W] (uint8 or already float 0-255):
+        scaled by 1/255 as the baselines' Atari policy."""
+        x = obs.reshape(-1, *self.spec.obs_shape).to(self.flat.dtype) / 255.0
+        out: torch.Tensor = self.trunk(x)
+        return out
+
+    def heads(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(distribution parameters, values) with one pass through a shared trunk."""
+        if self.spec.is_cnn:
+            h = self.features(obs)
+            return self.pi(h), self.v(h).squeeze(-1)
+        return self.dist_params(obs), self.value(obs)
+
     def dist_params(self, obs: torch.Tensor) -> torch.Tensor:
         """Distribution parameters: [mean, log_std] (box) or logits (discrete)."""
+        if self.spec.is_cnn:
+            return self.pi(self.features(obs))
         out = self.pi(obs)
         if self.spec.is_box:
             return torch.cat([out, self.log_std.expand_as(out)], dim=-1)
         return out
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
+        if self.spec.is_cnn:
+            return self.v(self.features(obs)).squeeze(-1)
         return self.v(obs).squeeze(-1)
 
 
@@ -337,16 +431,74 @@ class NumpyPolicy:
         params, values = self.forward(obs)
         if self.spec.is_box:
             actions = params[:, : self.spec.act_dim].copy()
-        else:
-            logp_all = D.categorical_log_softmax(params)
-            if deterministic:
-                actions = logp_all.argmax(-1)
-            else:
-                u = np.array([rng.random() for rng in rngs])
-                cdf = np.cumsum(np.exp(logp_all.astype(np.float64)), axis=-1)
-                actions = np.minimum(
-                    (cdf < u[:, None] * cdf[:, -1:]).sum(-1), self.spec.act_dim - 1
-                )
-            actions = actions.astype(np.int64)
-        logp = log_prob(self.spec, params, actions)
-        return actions, logp, params, values
+            return actions, log_prob(self.spec, params, actions), params, values
+        return (*sample_categorical(params, rngs, deterministic), params, values)
+
+
+def sample_categorical(
+    logits: np.ndarray, rngs: list[np.random.Generator], deterministic: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """(actions int64 [V], logp [V]) from logits [V, n]: inverse-CDF draws, one uniform from
+    each env's own generator (so the draw never depends on the batch), or the argmax."""
+    logp_all = D.categorical_log_softmax(logits)
+    if deterministic:
+        actions = logp_all.argmax(-1)
+    else:
+        u = np.array([rng.random() for rng in rngs])
+        cdf = np.cumsum(np.exp(logp_all.astype(np.float64)), axis=-1)
+        actions = np.minimum((cdf < u[:, None] * cdf[:, -1:]).sum(-1), logits.shape[-1] - 1)
+    actions = actions.astype(np.int64)
+    return actions, np.take_along_axis(logp_all, actions[:, None], axis=-1)[:, 0]
+
+
+class TorchPolicy:
+    """The CNN's inference on CPU: one batched torch forward over all of an actor's envs (the
+    convolutions are where the time goes, so numpy would gain nothing). The same interface as
+    :class:`NumpyPolicy` for Discrete actions."""
+
+    #: frames per forward at most (bounds the activations' memory for long evaluations)
+    MAX_BATCH = 512
+
+    def __init__(self, spec: PolicySpec, state: Mapping[str, np.ndarray]):
+        if not spec.is_cnn:
+            raise ValueError("TorchPolicy runs the CNN policy; vector policies use NumpyPolicy")
+        self.spec = spec
+        dtype = np.asarray(state["pi.weight"]).dtype
+        self.dtype = dtype
+        self.net = ActorCritic(spec, dtype=torch.float64 if dtype == np.float64 else torch.float32)
+        self.net.load_numpy_state(state)
+        self.net.requires_grad_(False)
+        self.n_out = spec.act_dim
+
+    def forward(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Frames [V, C, H, W] or [V, C*H*W] -> (logits [V, n], values [V])."""
+        x = torch.from_numpy(np.ascontiguousarray(obs))
+        n = x.shape[0]
+        logits, values = [], []
+        with torch.inference_mode():
+            for i in range(0, max(n, 1), self.MAX_BATCH):
+                lg, v = self.net.heads(x[i : i + self.MAX_BATCH])
+                logits.append(lg.numpy())
+                values.append(v.numpy())
+        return np.concatenate(logits), np.concatenate(values)
+
+    def value(self, obs: np.ndarray) -> np.ndarray:
+        return self.forward(obs)[1]
+
+    def greedy(self, obs: np.ndarray) -> int:
+        """The most likely action for ONE frame stack."""
+        return int(self.forward(np.asarray(obs)[None])[0][0].argmax())
+
+    def sample(
+        self, obs: np.ndarray, rngs: list[np.random.Generator], deterministic: bool = False
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """One action per env from its own generator: (actions, logp, logits, values)."""
+        logits, values = self.forward(obs)
+        return (*sample_categorical(logits, rngs, deterministic), logits, values)
+
+
+def inference_policy(
+    spec: PolicySpec, state: Mapping[str, np.ndarray]
+) -> NumpyPolicy | TorchPolicy:
+    """The actors' and the evaluator's forward for these weights: numpy MLP or torch CNN."""
+    return TorchPolicy(spec, state) if spec.is_cnn else NumpyPolicy(spec, state)

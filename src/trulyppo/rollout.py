@@ -27,14 +27,15 @@ import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
+from trulyppo.atari import GAME_EPISODE
 from trulyppo.chunk import Chunk
 from trulyppo.envs import make_env, probe_env
 from trulyppo.normalize import CLIP, EPS
-from trulyppo.policy import NumpyPolicy, PolicySpec
+from trulyppo.policy import NumpyPolicy, PolicySpec, TorchPolicy, inference_policy
 from trulyppo.wire import DEFAULT_MAX_ABS
 
 log = logging.getLogger("trulyppo.rollout")
@@ -125,14 +126,22 @@ class Collector:
         first = [
             env.reset(seed=seed + int(i))[0] for env, i in zip(self.envs, env_ids, strict=True)
         ]
-        #: the observations are not 1-D (each is then flattened before it is stored)
-        self._ravel = any(np.ndim(o) != 1 for o in first)
-        self.obs = np.stack([np.asarray(o, np.float64).reshape(-1) for o in first])
+        #: image frames stay uint8 [C, H, W] (a quarter of a float32 and a CNN input as they
+        #: are); vector observations are float64 and flattened
+        self.image = info.is_image
+        self.obs_dtype = np.dtype(np.uint8 if self.image else np.float64)
+        self.obs_shape = info.obs_shape
+        #: the observations are not 1-D vectors (each is then flattened before it is stored)
+        self._ravel = not self.image and any(np.ndim(o) != 1 for o in first)
+        #: episodes are whole games reported by the env (Atari: episodic life ends an episode
+        #: for the value at each life lost; the record is the game's raw score at game over)
+        self.game_episodes = self.image
+        self.obs = np.stack([self._as_obs(o) for o in first])
         #: the running episodes' return and length per env (Python numbers: updated per step)
         self.ep_return = [0.0] * len(env_ids)
         self.ep_length = [0] * len(env_ids)
         self.seq = 0
-        self.policy: NumpyPolicy | None = None
+        self.policy: NumpyPolicy | TorchPolicy | None = None
         self.norm_mean: np.ndarray | None = None
         self.norm_denom: np.ndarray | None = None
         self.policy_version = -1
@@ -153,7 +162,7 @@ class Collector:
         self, version: int, state: Mapping[str, np.ndarray], obs_norm: Mapping[str, np.ndarray]
     ) -> None:
         """Swap in new weights; called between chunks only."""
-        self.policy = NumpyPolicy(self.spec, state)
+        self.policy = inference_policy(self.spec, state)
         if obs_norm:
             mean = np.asarray(obs_norm["mean"], np.float64)
             var = np.asarray(obs_norm["var"], np.float64)
@@ -162,6 +171,12 @@ class Collector:
         else:  # the learner does not normalise observations
             self.norm_mean = self.norm_denom = None
         self.policy_version = int(version)
+
+    def _as_obs(self, o: Any) -> np.ndarray:
+        """An env's observation as the chunk stores it (uint8 frames / flat float64)."""
+        if self.image:
+            return np.asarray(o, np.uint8)
+        return np.asarray(o, np.float64).reshape(-1)
 
     def _norm(self, obs: np.ndarray) -> np.ndarray:
         if not self.normalize or self.norm_mean is None or self.norm_denom is None:
@@ -178,17 +193,20 @@ class Collector:
             raise RuntimeError("collect() before set_weights()")
         policy = self.policy
         box = self.spec.is_box
-        T, V, D = self.steps, len(self.envs), self.spec.obs_dim
+        mlp = cast(NumpyPolicy, policy)  # Box actions: always the numpy MLP (no CNN for Box)
+        T, V = self.steps, len(self.envs)
         P = self.spec.dist_param_dim
         A = self.spec.act_dim
+        O = self.obs_shape
+        image, games = self.image, self.game_episodes
         # row t + 1 receives the observations step t returns; row T is the chunk-end bootstrap
-        obs_buf = np.empty((T + 1, V, D), np.float64)
+        obs_buf = np.empty((T + 1, V, *O), self.obs_dtype)
         obs_buf[0] = self.obs
         act_buf = np.empty((T, V, A), policy.dtype) if box else np.empty((T, V), np.int64)
         logp_buf = np.empty((T, V), policy.dtype)
         dist_buf = np.empty((T, V, P), policy.dtype)
         if box:
-            dist_buf[:, :, A:] = policy.log_std  # state-independent: written once per chunk
+            dist_buf[:, :, A:] = mlp.log_std  # state-independent: written once per chunk
         val_buf = np.empty((T, V), policy.dtype)
         rew_buf = np.empty((T, V), np.float64)
         term_buf = np.zeros((T, V), bool)
@@ -213,7 +231,7 @@ class Collector:
         # normalize_obs's arithmetic (the sqrt hoisted in set_weights) into one reused buffer
         mean_o = self.norm_mean if self.normalize and self.norm_denom is not None else None
         denom_o = self.norm_denom
-        x_buf = np.empty((V, D), np.float64)
+        x_buf = np.empty((V, *O), np.float64)
         t_inf = t_env = 0.0
         clock = time.perf_counter
         t0 = clock()
@@ -227,7 +245,7 @@ class Collector:
                 np.minimum(x, CLIP, out=x)
                 np.maximum(x, -CLIP, out=x)
             if box:
-                actions, logp, mean, values = policy.act_box(x, rngs)
+                actions, logp, mean, values = mlp.act_box(x, rngs)
                 dist_buf[t, :, :A] = mean
                 env_actions = np.minimum(np.maximum(actions, low), high)
             else:
@@ -243,7 +261,7 @@ class Collector:
             for i in range(V):
                 env = envs[i]
                 try:
-                    o, r, term, trunc, _ = env.step(env_actions[i])
+                    o, r, term, trunc, info = env.step(env_actions[i])
                 except Exception as e:  # a crashing simulator must not kill the actor
                     why = f"{type(e).__name__}: {str(e)[:200]}"
                     next_obs[i] = self._broken(i, t, "step", why, valid, ep_start, errors)
@@ -269,8 +287,8 @@ class Collector:
                 ep_return[i] += r
                 ep_length[i] += 1
                 if term or trunc:
-                    fo = np.asarray(o, np.float64).reshape(-1)
-                    if not np.abs(fo).max() <= lim:
+                    fo = self._as_obs(o)
+                    if not image and not np.abs(fo).max() <= lim:
                         reason = "magnitude" if np.isfinite(fo).all() else "nonfinite"
                         why = "final observation out of bounds"
                         next_obs[i] = self._broken(i, t, reason, why, valid, ep_start, errors)
@@ -281,16 +299,23 @@ class Collector:
                     if trunc_buf[t, i]:
                         final_index.append(t * V + i)
                         final_obs.append(fo)
-                    ep_ret.append(ep_return[i])
-                    ep_len.append(ep_length[i])
-                    ep_t.append(t)
+                    if not games:
+                        ep_ret.append(ep_return[i])
+                        ep_len.append(ep_length[i])
+                        ep_t.append(t)
+                    elif GAME_EPISODE in info:  # a whole game ended (not just a life)
+                        game = info[GAME_EPISODE]
+                        ep_ret.append(float(game["r"]))
+                        ep_len.append(int(game["l"]))
+                        ep_t.append(t)
                     ep_return[i] = 0.0
                     ep_length[i] = 0
                     ep_start[i] = t + 1
                     next_obs[i] = self._reset(i, errors)
                     continue
                 next_obs[i] = np.ravel(o) if ravel else o
-            if not np.abs(next_obs).max() <= lim:  # one check per step for all V envs
+            # one check per step for all V envs (uint8 frames are bounded by their type)
+            if not image and not np.abs(next_obs).max() <= lim:
                 ok = (np.abs(next_obs) <= lim).all(axis=1)
                 for j in np.flatnonzero(~ok).tolist():
                     reason = "magnitude" if np.isfinite(next_obs[j]).all() else "nonfinite"
@@ -301,7 +326,7 @@ class Collector:
             t_env += clock() - tb
         obs = obs_buf[T]
         self.obs = obs.copy()
-        fobs = np.stack(final_obs) if final_obs else np.zeros((0, D))
+        fobs = np.stack(final_obs) if final_obs else np.zeros((0, *O), self.obs_dtype)
         fval = policy.value(self._norm(fobs)) if final_obs else np.zeros(0, policy.dtype)
         chunk = Chunk(
             run_id=self.run_id,
@@ -373,8 +398,8 @@ class Collector:
         """Reset env ``i``; rebuild it if reset fails or returns garbage (counted as ``reset``)."""
         lim = DEFAULT_MAX_ABS
         try:
-            o = np.asarray(self.envs[i].reset()[0], np.float64).reshape(-1)
-            if np.abs(o).max() <= lim:
+            o = self._as_obs(self.envs[i].reset()[0])
+            if self.image or np.abs(o).max() <= lim:
                 return o
             why = "reset returned an out-of-bounds observation"
         except Exception as e:
@@ -399,8 +424,8 @@ class Collector:
         self.envs[i] = env
         self._warn[i] = _mujoco_bad_warning_slots(env)
         seed = self.seed + gid + REBUILD_SEED_STRIDE * self._rebuilds[i]
-        o = np.asarray(env.reset(seed=seed)[0], np.float64).reshape(-1)
-        if not np.abs(o).max() <= lim:
+        o = self._as_obs(env.reset(seed=seed)[0])
+        if not self.image and not np.abs(o).max() <= lim:
             raise RuntimeError(
                 f"env {gid} returns an out-of-bounds observation even after a rebuild"
             )

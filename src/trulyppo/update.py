@@ -54,8 +54,17 @@ ENGINES: dict[str, type[Updater]] = {
 }
 
 
-def make_updater(name: str, model: ActorCritic, settings: UpdateSettings) -> Updater:
-    """An update engine by name: 'fast' (default) or 'autograd' (the reference)."""
+def make_updater(
+    name: str, model: ActorCritic, settings: UpdateSettings, device: str = "cpu"
+) -> Updater:
+    """An update engine by name: 'fast' (default, MLPs on the CPU) or 'autograd' (the torch
+    engine: the MLPs' reference, the CNN's engine, the only one that runs on a GPU)."""
     if name not in ENGINES:
         raise ValueError(f"unknown update engine {name!r}; choose one of {sorted(ENGINES)}")
-    return ENGINES[name](model, settings)
+    if name == "autograd":
+        return AutogradUpdater(model, settings, device)
+    if model.spec.is_cnn:
+        raise ValueError("the fast engine is written for the MLPs; the CNN trains with autograd")
+    if device != "cpu":
+        raise ValueError(f"the fast engine runs on the CPU only (device {device!r})")
+    return FastUpdater(model, settings)

@@ -1,9 +1,11 @@
-"""The reference engine: torch autograd through ``Surrogate.objective``, ``clip_grad_norm_``
-and ``torch.optim.Adam``. Tests hold the fast engine to it (float64, 1e-8), and it stays
-selectable (``engine: autograd``)."""
+"""The torch engine: autograd through ``Surrogate.objective``, ``clip_grad_norm_`` and
+``torch.optim.Adam``. For MLPs it is the reference the fast engine is held to (float64, 1e-8)
+and stays selectable (``engine: autograd``); the CNN policy (Atari) always trains with it, on
+a CUDA GPU when one is given (``device``)."""
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Mapping
 
@@ -25,23 +27,64 @@ from trulyppo.update_base import (
 _FIELDS = ("obs", "actions", "logp_old", "dist_old", "values_old", "returns", "adv")
 
 
-class AutogradUpdater(Updater):
-    """The reference: torch autograd, ``clip_grad_norm_`` and ``torch.optim.Adam``."""
+#: samples per forward pass when the whole batch is evaluated (bounds the CNN's activations)
+FORWARD_CHUNK = 1024
 
-    def __init__(self, model: ActorCritic, settings: UpdateSettings):
+
+class AutogradUpdater(Updater):
+    """torch autograd, ``clip_grad_norm_`` and ``torch.optim.Adam``.
+
+    ``device``: where the update runs. On "cpu" the optimiser steps the model itself (its
+    parameters are views into the flat buffer). On another device (CUDA) a copy of the model
+    lives there, the batch is moved there once per update, and the trained parameters are
+    copied back into the flat buffer after each update (what actors and checkpoints read).
+    """
+
+    def __init__(
+        self,
+        model: ActorCritic,
+        settings: UpdateSettings,
+        device: str = "cpu",
+        device_copy: bool | None = None,
+    ):
+        """``device_copy``: train a separate copy of the model (default: on any device but
+        the CPU; tests force it on the CPU to exercise the copy-back path)."""
         super().__init__(model, settings)
+        self.device = torch.device(device)
+        separate = self.device.type != "cpu" if device_copy is None else device_copy
+        self.net = copy.deepcopy(model).to(self.device) if separate else model
         self.opt = torch.optim.Adam(
-            model.parameters(), lr=settings.lr, eps=settings.adam_eps, foreach=False
+            self.net.parameters(), lr=settings.lr, eps=settings.adam_eps, foreach=False
         )
 
     def _set_optimizer_lr(self, lr: float) -> None:
         for g in self.opt.param_groups:
             g["lr"] = lr
 
+    def _tensor(self, a: np.ndarray) -> torch.Tensor:
+        """A batch array as a tensor on the update's device (floats in the model's dtype)."""
+        arr = np.asarray(a)
+        if arr.dtype.kind == "f":
+            arr = arr.astype(self.model.flat.numpy().dtype, copy=False)
+        return torch.from_numpy(np.ascontiguousarray(arr)).to(self.device)
+
     def forward(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        dist, values = [], []
         with torch.no_grad():
-            x = torch.from_numpy(np.asarray(obs, dtype=self.model.flat.numpy().dtype))
-            return self.model.dist_params(x).numpy(), self.model.value(x).numpy()
+            for i in range(0, max(len(obs), 1), FORWARD_CHUNK):
+                d, v = self.net.heads(self._tensor(obs[i : i + FORWARD_CHUNK]))
+                dist.append(d.cpu().numpy())
+                values.append(v.cpu().numpy())
+        return np.concatenate(dist), np.concatenate(values)
+
+    def _sync_to_host(self) -> None:
+        """The device copy's trained parameters into the model's flat buffer."""
+        if self.net is not self.model:
+            with torch.no_grad():
+                for p_host, p_dev in zip(
+                    self.model.parameters(), self.net.parameters(), strict=True
+                ):
+                    p_host.copy_(p_dev.detach().cpu())
 
     def _losses(
         self, t: Mapping[str, torch.Tensor], idx: torch.Tensor, surrogate: Surrogate
@@ -50,13 +93,12 @@ class AutogradUpdater(Updater):
         -mean(L_t) + vf_coef * 0.5 * mean(max((v-R)^2, (v_clip-R)^2)) - ent_coef * mean(H)."""
         s = self.settings
         obs = t["obs"][idx]
-        dist_new = self.model.dist_params(obs)
+        dist_new, v = self.net.heads(obs)
         logp = log_prob(self.spec, dist_new, t["actions"][idx])
         ratio = torch.exp(logp - t["logp_old"][idx])
         kl = kl_divergence(self.spec, t["dist_old"][idx], dist_new)
         out = surrogate.evaluate(ratio, t["adv"][idx], kl)
         policy_loss = -out.objective.mean()
-        v = self.model.value(obs)
         v_old, ret = t["values_old"][idx], t["returns"][idx]
         v_clip = v_old + torch.clamp(v - v_old, -s.value_clip, s.value_clip)
         value_loss = 0.5 * torch.max((v - ret) ** 2, (v_clip - ret) ** 2).mean()
@@ -67,8 +109,8 @@ class AutogradUpdater(Updater):
     def update(self, batch: Batch, surrogate: Surrogate, rng: np.random.Generator) -> UpdateStats:
         s = self.settings
         b = batch.cast(self.model.flat.numpy().dtype)
-        t = {k: torch.from_numpy(np.asarray(getattr(b, k))) for k in _FIELDS}
-        params = list(self.model.parameters())
+        t = {k: self._tensor(getattr(b, k)) for k in _FIELDS}
+        params = list(self.net.parameters())
         pl_sum = vl_sum = mf_sum = gn_sum = 0.0
         steps = 0
         first_dev = first_kl = 0.0
@@ -76,7 +118,7 @@ class AutogradUpdater(Updater):
         last_epoch_from = (s.epochs - 1) * s.minibatches
         for idx_np in minibatch_indices(len(b), s.minibatches, s.epochs, rng):
             loss, policy_loss, value_loss, ratio, kl, mf = self._losses(
-                t, torch.from_numpy(idx_np), surrogate
+                t, torch.from_numpy(idx_np).to(self.device), surrogate
             )
             self.opt.zero_grad(set_to_none=False)
             loss.backward()
@@ -93,6 +135,7 @@ class AutogradUpdater(Updater):
             mf_sum += float(mf)
             gn_sum += gnorm
             steps += 1
+        self._sync_to_host()
         dist_np, values_np = self.forward(b.obs)
         return final_stats(
             self.spec,
@@ -117,13 +160,13 @@ class AutogradUpdater(Updater):
         m, v = np.zeros(n, dtype), np.zeros(n, dtype)
         step = 0
         for (_name, (off, shape)), p in zip(
-            self.model.layout.items(), self.model.parameters(), strict=True
+            self.model.layout.items(), self.net.parameters(), strict=True
         ):
             st = self.opt.state.get(p)
             if st:
                 size = int(np.prod(shape))
-                m[off : off + size] = st["exp_avg"].reshape(-1).numpy()
-                v[off : off + size] = st["exp_avg_sq"].reshape(-1).numpy()
+                m[off : off + size] = st["exp_avg"].reshape(-1).cpu().numpy()
+                v[off : off + size] = st["exp_avg_sq"].reshape(-1).cpu().numpy()
                 step = int(st["step"])
         return {"m": m, "v": v, "step": np.array(step)}
 
@@ -134,11 +177,23 @@ class AutogradUpdater(Updater):
             return
         m, v = np.asarray(state["m"]), np.asarray(state["v"])
         for (_name, (off, shape)), p in zip(
-            self.model.layout.items(), self.model.parameters(), strict=True
+            self.model.layout.items(), self.net.parameters(), strict=True
         ):
             size = int(np.prod(shape))
             self.opt.state[p] = {
                 "step": torch.tensor(float(step)),
-                "exp_avg": torch.from_numpy(m[off : off + size].reshape(shape).copy()),
-                "exp_avg_sq": torch.from_numpy(v[off : off + size].reshape(shape).copy()),
+                "exp_avg": torch.from_numpy(m[off : off + size].reshape(shape).copy()).to(
+                    self.device
+                ),
+                "exp_avg_sq": torch.from_numpy(v[off : off + size].reshape(shape).copy()).to(
+                    self.device
+                ),
             }
+
+    def load_parameters(self) -> None:
+        if self.net is not self.model:
+            with torch.no_grad():
+                for p_host, p_dev in zip(
+                    self.model.parameters(), self.net.parameters(), strict=True
+                ):
+                    p_dev.copy_(p_host.detach().to(self.device))

@@ -48,7 +48,8 @@ class UpdateSettings:
 class Batch:
     """One update's samples, flattened over time and envs (N = T * envs)."""
 
-    #: normalised observations (with the behaviour policy's normaliser state) [N, obs_dim]
+    #: normalised observations (with the behaviour policy's normaliser state) [N, obs_dim],
+    #: or raw uint8 frames [N, C*H*W] for the CNN
     obs: np.ndarray
     actions: np.ndarray  # [N, act_dim] or [N]
     #: behaviour log-probs, recorded at sampling time [N]
@@ -67,8 +68,10 @@ class Batch:
 
     def cast(self, dtype: np.dtype | type) -> Batch:
         act = self.actions if self.actions.dtype.kind in "iu" else self.actions.astype(dtype)
+        # uint8 frames stay uint8 (the CNN scales them; a float copy would be 4-8x the memory)
+        obs = self.obs if self.obs.dtype == np.uint8 else self.obs.astype(dtype, copy=False)
         return Batch(
-            obs=np.ascontiguousarray(self.obs, dtype=dtype),
+            obs=np.ascontiguousarray(obs),
             actions=act,
             logp_old=self.logp_old.astype(dtype),
             dist_old=self.dist_old.astype(dtype),
@@ -256,3 +259,8 @@ class Updater(ABC):
     @abstractmethod
     def load_optimizer_state(self, state: Mapping[str, np.ndarray]) -> None:
         """Restore what ``optimizer_state`` returned (of this engine or the other)."""
+
+    def load_parameters(self) -> None:  # noqa: B027  (an optional hook, no-op by default)
+        """Called after the model's flat buffer was written (a checkpoint load): an engine
+        training a copy elsewhere (a GPU) refreshes it; engines on the buffer itself do
+        nothing."""

@@ -276,10 +276,14 @@ _F8 = np.dtype("<f8")
 _I4 = np.dtype("<i4")
 _I8 = np.dtype("<i8")
 _B1 = np.dtype("|b1")
+_U1 = np.dtype("|u1")
+#: image observations (Atari frames): raw 0-255 pixels, never anything else
+UINT8_DTYPES: Final[Mapping[str, np.dtype[Any]]] = {"|u1": _U1}
 FLOAT_DTYPES: Final[Mapping[str, np.dtype[Any]]] = {"<f4": _F4, "<f8": _F8}
 INT_DTYPES: Final[Mapping[str, np.dtype[Any]]] = {"<i4": _I4, "<i8": _I8}
 BOOL_DTYPES: Final[Mapping[str, np.dtype[Any]]] = {"|b1": _B1}
 _NUM_DTYPES: Final[Mapping[str, np.dtype[Any]]] = {**FLOAT_DTYPES, **INT_DTYPES}
+_OBS_DTYPES: Final[Mapping[str, np.dtype[Any]]] = {**FLOAT_DTYPES, **UINT8_DTYPES}
 _ANY_DTYPES: Final[Mapping[str, np.dtype[Any]]] = {**FLOAT_DTYPES, **INT_DTYPES, **BOOL_DTYPES}
 
 
@@ -341,6 +345,12 @@ class ChunkSpec:
     max_bytes: int  # configured maximum message size
     max_abs: float = DEFAULT_MAX_ABS  # |obs|, |reward|, |value|, ... bound
     max_policy_version: int | None = None
+    #: image observations: each observation is a uint8 frame stack of this shape ([C, H, W],
+    #: prod = obs_dim) and obs/final_obs/bootstrap_obs must be ``|u1``; () = float vectors
+    obs_shape: tuple[int, ...] = ()
+    #: episodes are whole games (Atari's episodic life): a terminated step may end only a life,
+    #: so there may be FEWER episode records than terminated|truncated steps (never more)
+    game_episodes: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.run_id, str) or not 0 < len(self.run_id) <= MAX_STR_LEN:
@@ -360,17 +370,33 @@ class ChunkSpec:
             raise ValueError("max_abs must be positive and finite")
         if self.max_policy_version is not None and self.max_policy_version < 0:
             raise ValueError("max_policy_version must be >= 0 or None")
+        if self.obs_shape and (
+            any(int(d) < 1 for d in self.obs_shape) or math.prod(self.obs_shape) != self.obs_dim
+        ):
+            raise ValueError(f"obs_shape {self.obs_shape} must be positive with prod obs_dim")
+
+    @property
+    def image(self) -> bool:
+        """Observations are uint8 frames of ``obs_shape``."""
+        return bool(self.obs_shape)
+
+    @property
+    def obs_item_shape(self) -> tuple[int, ...]:
+        """The shape of one observation on the wire: the frame stack, or ``(obs_dim,)``."""
+        return tuple(self.obs_shape) if self.obs_shape else (self.obs_dim,)
 
     def encoded_size_bound(self) -> int:
         """Worst-case encoded size of a valid chunk of this spec (all-float64/int64, T and V at
         their maxima, every step truncated and ending an episode). Use it to size ``max_bytes``."""
         t, v, o = self.max_steps, self.max_envs, self.obs_dim
         tv = t * v
+        obs_bytes = o * (1 if self.image else 8)  # one observation
         act = self.act_dim if self.action_kind == ACTION_BOX else 1
-        per_step = o + act + self.dist_param_dim + 3  # obs, actions, dist, logp, values, rewards
-        per_step += 2 + o  # final_index, final_values, final_obs (K = T*V)
+        per_step = act + self.dist_param_dim + 3  # actions, dist, logp, values, rewards
+        per_step += 2  # final_index, final_values (K = T*V)
         per_step += 3  # episode returns, lengths, end_t (E = T*V)
-        data = 8 * (tv * per_step + v * (o + 2)) + 3 * tv  # + env_ids, bootstrap; bools
+        # 8 bytes per number + obs, final_obs per step, bootstrap obs + env_ids, values; bools
+        data = 8 * (tv * per_step + 2 * v) + obs_bytes * (2 * tv + v) + 3 * tv
         errors = len(ENV_ERROR_REASONS) * 24
         return data + 25 * 96 + 4 * (MAX_STR_LEN + 8) + errors + 64
 
@@ -419,7 +445,7 @@ def _chunk_body(chunk: Chunk) -> bytes:
             F_SEQ: int(chunk.seq),
             F_POLICY_VERSION: int(chunk.policy_version),
             F_ENV_IDS: _enc_array(chunk.env_ids, INT_DTYPES, F_ENV_IDS),
-            F_OBS: _enc_array(chunk.obs, FLOAT_DTYPES, F_OBS),
+            F_OBS: _enc_array(chunk.obs, _OBS_DTYPES, F_OBS),
             F_ACTIONS: _enc_array(chunk.actions, _NUM_DTYPES, F_ACTIONS),
             F_LOGP: _enc_array(chunk.logp, FLOAT_DTYPES, F_LOGP),
             F_DIST_PARAMS: _enc_array(chunk.dist_params, FLOAT_DTYPES, F_DIST_PARAMS),
@@ -428,9 +454,9 @@ def _chunk_body(chunk: Chunk) -> bytes:
             F_TERMINATED: _enc_array(chunk.terminated, BOOL_DTYPES, F_TERMINATED),
             F_TRUNCATED: _enc_array(chunk.truncated, BOOL_DTYPES, F_TRUNCATED),
             F_FINAL_INDEX: _enc_array(chunk.final_index, INT_DTYPES, F_FINAL_INDEX),
-            F_FINAL_OBS: _enc_array(chunk.final_obs, FLOAT_DTYPES, F_FINAL_OBS),
+            F_FINAL_OBS: _enc_array(chunk.final_obs, _OBS_DTYPES, F_FINAL_OBS),
             F_FINAL_VALUES: _enc_array(chunk.final_values, FLOAT_DTYPES, F_FINAL_VALUES),
-            F_BOOTSTRAP_OBS: _enc_array(chunk.bootstrap_obs, FLOAT_DTYPES, F_BOOTSTRAP_OBS),
+            F_BOOTSTRAP_OBS: _enc_array(chunk.bootstrap_obs, _OBS_DTYPES, F_BOOTSTRAP_OBS),
             F_BOOTSTRAP_VALUES: _enc_array(
                 chunk.bootstrap_values, FLOAT_DTYPES, F_BOOTSTRAP_VALUES
             ),
@@ -895,7 +921,15 @@ def _validate_chunk(
             R_SHAPE, f"T={t_len}, V={v_len} outside [1, {spec.max_steps}] x [1, {spec.max_envs}]"
         )
     tv = (t_len, v_len)
-    obs_dim = spec.obs_dim
+    obs_item = spec.obs_item_shape
+    obs_dtypes = UINT8_DTYPES if spec.image else FLOAT_DTYPES
+
+    def observations(field: str, shape: tuple[int, ...]) -> np.ndarray:
+        a = arr(field, obs_dtypes)
+        _expect_shape(a, field, shape)
+        if not spec.image:  # uint8 pixels are bounded by their type
+            _check_finite(a, field, max_abs)
+        return a
 
     env_ids = arr(F_ENV_IDS, INT_DTYPES)
     _expect_shape(env_ids, F_ENV_IDS, (v_len,))
@@ -903,14 +937,16 @@ def _validate_chunk(
         raise WireError(R_ENV_IDS, "env_ids must be unique and non-negative")
 
     floats: list[tuple[str, tuple[int, ...]]] = [
-        (F_OBS, (*tv, obs_dim)),
         (F_LOGP, tv),
         (F_DIST_PARAMS, (*tv, spec.dist_param_dim)),
         (F_VALUES, tv),
-        (F_BOOTSTRAP_OBS, (v_len, obs_dim)),
         (F_BOOTSTRAP_VALUES, (v_len,)),
     ]
-    out: dict[str, np.ndarray] = {F_REWARDS: rewards}
+    out: dict[str, np.ndarray] = {
+        F_REWARDS: rewards,
+        F_OBS: observations(F_OBS, (*tv, *obs_item)),
+        F_BOOTSTRAP_OBS: observations(F_BOOTSTRAP_OBS, (v_len, *obs_item)),
+    }
     _check_finite(rewards, F_REWARDS, max_abs)
     for field, shape in floats:
         a = arr(field, FLOAT_DTYPES)
@@ -934,15 +970,16 @@ def _validate_chunk(
 
     # truncation bootstrap records: K of them, one per truncated step
     final_index = arr(F_FINAL_INDEX, INT_DTYPES)
-    final_obs = arr(F_FINAL_OBS, FLOAT_DTYPES)
+    final_obs = arr(F_FINAL_OBS, obs_dtypes)
     final_values = arr(F_FINAL_VALUES, FLOAT_DTYPES)
-    if final_index.ndim != 1 or final_values.ndim != 1 or final_obs.ndim != 2:
-        raise WireError(R_SHAPE, "final_index/final_values must be [K], final_obs [K, obs_dim]")
+    if final_index.ndim != 1 or final_values.ndim != 1 or final_obs.ndim != 1 + len(obs_item):
+        raise WireError(R_SHAPE, "final_index/final_values must be [K], final_obs [K, *obs]")
     k = final_index.shape[0]
     if final_obs.shape[0] != k or final_values.shape[0] != k:
         raise WireError(R_LENGTH, "final_index, final_obs, final_values disagree on K")
-    _expect_shape(final_obs, F_FINAL_OBS, (k, obs_dim))
-    _check_finite(final_obs, F_FINAL_OBS, max_abs)
+    _expect_shape(final_obs, F_FINAL_OBS, (k, *obs_item))
+    if not spec.image:
+        _check_finite(final_obs, F_FINAL_OBS, max_abs)
     _check_finite(final_values, F_FINAL_VALUES, max_abs)
     n_trunc = int(np.count_nonzero(truncated))
     if k:
@@ -972,9 +1009,12 @@ def _validate_chunk(
             raise WireError(R_MAGNITUDE, f"{F_EPISODE_RETURNS} exceeds max_abs * length")
     done = terminated | truncated
     done_per_t = np.count_nonzero(done, axis=1)
-    if n_ep != int(done_per_t.sum()) or not np.array_equal(
-        np.bincount(ep_end_t.astype(np.intp), minlength=t_len), done_per_t
-    ):
+    ends_per_t = np.bincount(ep_end_t.astype(np.intp), minlength=t_len)
+    if spec.game_episodes:
+        # a life lost terminates a step without ending the game: at most one record per end
+        if (ends_per_t > done_per_t).any():
+            raise WireError(R_EPISODE, "more episode records than terminated|truncated steps")
+    elif n_ep != int(done_per_t.sum()) or not np.array_equal(ends_per_t, done_per_t):
         raise WireError(R_EPISODE, "episode_end_t does not match the terminated|truncated steps")
 
     valid = arr(F_VALID, BOOL_DTYPES)

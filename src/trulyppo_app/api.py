@@ -28,7 +28,7 @@ from trulyppo import runkey
 from trulyppo.config import TrainConfig, build_config
 from trulyppo.errors import ConfigError, UserError
 from trulyppo.normalize import normalize_obs
-from trulyppo.policy import NumpyPolicy
+from trulyppo.policy import NumpyPolicy, TorchPolicy
 from trulyppo.wire import ID_RULE, id_part, is_valid_id
 from trulyppo_learner import checkpoint
 from trulyppo_learner.evaluate import EvalResult, evaluate, load_policy
@@ -73,7 +73,7 @@ class Policy:
 
     def __init__(
         self,
-        net: NumpyPolicy,
+        net: NumpyPolicy | TorchPolicy,
         obs_norm: Mapping[str, np.ndarray] | None,
         version: int,
         action_low: np.ndarray | None = None,
@@ -101,8 +101,9 @@ class Policy:
 
     def normalize(self, obs: np.ndarray) -> np.ndarray:
         """Raw observations -> what the network saw in training (``normalize_obs``)."""
-        x = np.asarray(obs, np.float64)
-        return x if self._obs_norm is None else normalize_obs(x, self._obs_norm)
+        if self._obs_norm is None:
+            return np.asarray(obs)
+        return normalize_obs(np.asarray(obs, np.float64), self._obs_norm)
 
     def predict(
         self,
@@ -110,19 +111,21 @@ class Policy:
         deterministic: bool = True,
         rng: np.random.Generator | None = None,
     ) -> np.ndarray:
-        """Actions for one observation ``[obs_dim]`` or a batch ``[n, obs_dim]``.
+        """Actions for one observation ``[obs_dim]`` or a batch ``[n, obs_dim]`` (an Atari
+        policy: one uint8 frame stack ``[C, H, W]`` as the env returns it, or ``[n, C, H, W]``).
 
         ``deterministic``: the Gaussian's mean / the most likely category (the paper's
         evaluation); otherwise a sample from the policy with ``rng`` (default: a fresh one).
         """
-        x = np.asarray(obs, np.float64)
-        single = x.ndim == 1
-        if x.ndim not in (1, 2) or x.shape[-1] != self.spec.obs_dim:
-            raise ConfigError(
-                f"observations must be [{self.spec.obs_dim}] or [n, {self.spec.obs_dim}], "
-                f"got shape {x.shape}"
-            )
-        batch = self.normalize(x.reshape(1, -1) if single else x)
+        item = self.spec.obs_shape or (self.spec.obs_dim,)
+        x = np.asarray(obs) if self.spec.is_cnn else np.asarray(obs, np.float64)
+        single = x.shape == item
+        if not single and x.shape[1:] != item:
+            dims = ", ".join(map(str, item))
+            raise ConfigError(f"observations must be [{dims}] or [n, {dims}], got {x.shape}")
+        if self.spec.is_cnn and x.dtype != np.uint8:
+            raise ConfigError(f"frames must be uint8 pixels, got {x.dtype}")
+        batch = self.normalize(x[None] if single else x)
         if deterministic:
             # row by row through greedy(): bit-identical to evaluation's actions (the batched
             # float32 matmul rounds differently from the 1-D path by ~1e-7)

@@ -187,7 +187,7 @@ def test_empty_yaml_is_fine(tmp_path: Path) -> None:
         ({"anneal_clip": 1}, "anneal_clip must be true or false"),
         ({"env_id": ""}, "env_id must be a non-empty string"),
         ({"env_id": 3}, "env_id must be a non-empty string"),
-        ({"preset": "atari"}, "preset must be one of"),
+        ({"preset": "arcade"}, "preset must be one of"),
         ({"runtime": "k8s"}, "runtime must be one of"),
         ({"mode": "semi"}, "mode must be one of"),
         ({"engine": "jax"}, "engine must be one of"),

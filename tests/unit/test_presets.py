@@ -12,21 +12,25 @@ import pytest
 import yaml
 
 from trulyppo.config import (
+    ATARI_PRESET,
     DISCRETE_PRESET,
     DISCRETE_SURROGATE_OVERRIDES,
     TASK_OVERRIDES,
     TASK_SURROGATE_OVERRIDES,
     build_config,
 )
-from trulyppo.surrogates import DEFAULTS
+from trulyppo.errors import ConfigError
+from trulyppo.surrogates import DEFAULTS, SURROGATES
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "algorithm.md"
-#: subsection of "Defaults per task" -> (env id that selects it, discrete action space)
-SECTIONS: dict[str, tuple[str, bool]] = {
+#: subsection of "Defaults per task" -> (env id that selects it, discrete action space; None:
+#: probe the env, as the CLI does: the Atari preset is chosen by the observation space)
+SECTIONS: dict[str, tuple[str, bool | None]] = {
     "MuJoCo": ("Hopper-v5", False),
     "Humanoid": ("Humanoid-v5", False),
     "HalfCheetah": ("HalfCheetah-v5", False),
     "Discrete (Atari setting)": ("CartPole-v1", True),
+    "Atari": ("ALE/Breakout-v5", None),
 }
 #: the paper's appendix tables (MuJoCo and Atari), typed in from the paper
 PAPER: dict[tuple[str, str, str], float] = {
@@ -55,9 +59,27 @@ PAPER: dict[tuple[str, str, str], float] = {
     ("Discrete (Atari setting)", "", "lr"): 2.5e-4,
     ("Discrete (Atari setting)", "", "steps_per_env"): 128,
     ("Discrete (Atari setting)", "", "ent_coef"): 0.01,
+    ("Atari", "ppo", "epsilon"): 0.1,
+    ("Atari", "ppo-rb", "epsilon"): 0.1,
+    ("Atari", "ppo-rb", "alpha"): 0.01,
+    ("Atari", "tr-ppo", "delta"): 0.001,
+    ("Atari", "truly-ppo", "delta"): 0.0008,
+    ("Atari", "truly-ppo", "alpha"): 20.0,
+    ("Atari", "", "lr"): 2.5e-4,
+    ("Atari", "", "steps_per_env"): 128,
+    ("Atari", "", "epochs"): 4,
+    ("Atari", "", "minibatches"): 4,
+    ("Atari", "", "ent_coef"): 0.01,
+    ("Atari", "", "total_steps"): 10_000_000,
 }
 #: 64 parallel envs (Humanoid) and 8 (Atari), 2 (other MuJoCo tasks): actors x envs_per_actor
-PAPER_ENVS = {"MuJoCo": 2, "Humanoid": 64, "HalfCheetah": 2, "Discrete (Atari setting)": 8}
+PAPER_ENVS = {
+    "MuJoCo": 2,
+    "Humanoid": 64,
+    "HalfCheetah": 2,
+    "Discrete (Atari setting)": 8,
+    "Atari": 8,
+}
 
 
 def _rows() -> list[tuple[str, str, str, Any]]:
@@ -142,6 +164,36 @@ def test_every_preset_value_is_documented() -> None:
     for sur, params in DEFAULTS.items():
         for k in params:
             assert ("MuJoCo", sur, k) in documented, (sur, k)
+    for k in set(ATARI_PRESET) - set(DISCRETE_PRESET):
+        assert ("Atari", "", k) in documented, k
+
+
+@pytest.mark.parametrize("surrogate", sorted(SURROGATES))
+def test_atari_is_the_discrete_preset_on_frames(surrogate: str) -> None:
+    """One definition: every Atari value that is not about frames is the discrete preset's,
+    for every surrogate; the frame-specific ones are what the CNN path needs."""
+    atari = build_config({"env_id": "ALE/Breakout-v5", "surrogate": surrogate})
+    disc = build_config({"env_id": "CartPole-v1", "surrogate": surrogate}, discrete=True)
+    assert atari.preset == "auto"
+    assert atari.surrogate_params == disc.surrogate_params
+    for k, v in DISCRETE_PRESET.items():
+        assert getattr(atari, k) == v == getattr(disc, k), k
+    assert (atari.engine, atari.normalize_obs, atari.normalize_reward) == ("autograd", False, False)
+    assert atari.anneal_clip
+    assert atari.anneal_lr
+    # the NoFrameskip-v4 ids pick it too; an explicit preset wins over the probe
+    assert build_config({"env_id": "BreakoutNoFrameskip-v4"}).engine == "autograd"
+    assert build_config({"env_id": "ALE/Pong-v5", "preset": "discrete", "engine": "autograd",
+                         "normalize_obs": False}).normalize_reward  # fmt: skip
+
+
+def test_what_frames_cannot_do_is_refused() -> None:
+    with pytest.raises(ConfigError, match="engine autograd"):
+        build_config({"env_id": "ALE/Breakout-v5", "engine": "fast"})
+    with pytest.raises(ConfigError, match="normalize_obs must be false"):
+        build_config({"env_id": "ALE/Breakout-v5", "normalize_obs": True})
+    with pytest.raises(ConfigError, match="device cuda needs engine autograd"):
+        build_config({"env_id": "Hopper-v5", "device": "cuda"}, discrete=False)
 
 
 def test_annealing_of_the_discrete_preset_hand_computed() -> None:

@@ -17,6 +17,7 @@ from typing import Any
 
 from trulyppo import runkey, transport, wire
 from trulyppo.actor_settings import ActorSettings, StandaloneOptions
+from trulyppo.config import field_defaults
 from trulyppo.envs import probe_env
 from trulyppo_actor.actor import ActorLoop
 
@@ -27,11 +28,17 @@ log = logging.getLogger("trulyppo.actor")
 EXTERNAL_ENV_BASE = 1_000_000
 
 
+#: the policy's hidden sizes when the weights have no MLP (TrainConfig's default)
+DEFAULT_HIDDEN: tuple[int, ...] = tuple(field_defaults()["hidden"])
+
+
 def hidden_from_state(state: dict[str, Any]) -> tuple[int, ...]:
-    """Hidden layer sizes from the policy's weight shapes (pi.<i>.weight is (out, in))."""
-    idx = sorted(
-        int(k.split(".")[1]) for k in state if k.startswith("pi.") and k.endswith("weight")
-    )
+    """Hidden layer sizes from the policy's weight shapes (pi.<i>.weight is (out, in)); the
+    CNN policy (one ``pi.weight`` head) has none, and takes the MLP default."""
+    parts = [k.split(".") for k in state]
+    idx = sorted(int(p[1]) for p in parts if len(p) == 3 and p[0] == "pi" and p[2] == "weight")
+    if not idx:
+        return DEFAULT_HIDDEN
     return tuple(int(state[f"pi.{i}.weight"].shape[0]) for i in idx[:-1])
 
 
@@ -93,6 +100,7 @@ def run_standalone(args: argparse.Namespace) -> int:
         mode=msg.mode,
         zenoh=zs.to_dict(),
         run_key=key.hex(),
+        obs_shape=info.obs_shape if info.is_image else (),
     )
     loop = ActorLoop(settings, idle_timeout=o.idle_timeout if o.idle_timeout > 0 else None)
 

@@ -17,13 +17,15 @@ across chunks, so none can chain across an actor's incarnations.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+import os
 import re
 import time
 import uuid
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,7 +35,8 @@ import torch
 from trulyppo import pin_threads
 from trulyppo.chunk import Chunk, WeightsMessage
 from trulyppo.config import TrainConfig
-from trulyppo.envs import probe_env
+from trulyppo.envs import policy_spec_for, probe_env
+from trulyppo.errors import ConfigError
 from trulyppo.gae import gae, normalize_advantages
 from trulyppo.normalize import RewardScaler, RunningMeanStd, normalize_obs
 from trulyppo.policy import ActorCritic, PolicySpec
@@ -63,10 +66,35 @@ class UpdateResult:
 
 
 def policy_spec(cfg: TrainConfig) -> PolicySpec:
-    info = probe_env(cfg.env_id)
-    return PolicySpec(
-        info.obs_dim, info.action_kind, info.act_dim, tuple(cfg.hidden), cfg.init_log_std
-    )
+    return policy_spec_for(probe_env(cfg.env_id), cfg.hidden, cfg.init_log_std)
+
+
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """torch's intra-op thread count set to ``n`` inside the block (restored after)."""
+    before = torch.get_num_threads()
+    if n == before:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def resolve_device(cfg: TrainConfig) -> str:
+    """``device`` as torch names it: auto picks CUDA for the torch engine when torch sees a
+    GPU; an explicit cuda without one is a ConfigError (not a silent fall-back)."""
+    cuda = torch.cuda.is_available()
+    if cfg.device == "auto":
+        return "cuda" if cuda and cfg.engine == "autograd" else "cpu"
+    if cfg.device == "cuda" and not cuda:
+        raise ConfigError(
+            f"device cuda: torch {torch.__version__} sees no CUDA GPU on this machine "
+            "(use --device auto or cpu)"
+        )
+    return cfg.device
 
 
 class Learner:
@@ -92,7 +120,14 @@ class Learner:
             value_clip=cfg.value_clip,
         )
         #: the update engine, used only through the Updater interface (optimiser state included)
-        self.updater: Updater = make_updater(cfg.engine, self.model, self.settings)
+        self.device = resolve_device(cfg)
+        #: torch threads of the update: the CNN's convolutions use every core in sync mode,
+        #: where the actors wait for the weights during the update (one thread otherwise: the
+        #: MLPs are too small for a pool, and async actors keep the other cores busy)
+        self.update_threads = (
+            len(os.sched_getaffinity(0)) if self.spec.is_cnn and cfg.mode == "sync" else 1
+        )
+        self.updater: Updater = make_updater(cfg.engine, self.model, self.settings, self.device)
         self.surrogate = make_surrogate(cfg.surrogate, **cfg.surrogate_params)
         self.obs_rms = RunningMeanStd((self.spec.obs_dim,))
         self.reward_scaler = RewardScaler(cfg.gamma, reset=cfg.reset_reward_return)
@@ -244,7 +279,8 @@ class Learner:
         invalid = sum(c.env_steps - c.num_valid for c in chunks)
         skipped = len(batch) < self.cfg.minibatches
         t0 = time.perf_counter()
-        stats = None if skipped else self.updater.update(batch, self.surrogate, self.rng)
+        with torch_threads(self.update_threads):
+            stats = None if skipped else self.updater.update(batch, self.surrogate, self.rng)
         update_seconds = time.perf_counter() - t0
         if stats is not None:
             self.surrogate.after_update(stats.kl_mean)
@@ -321,6 +357,7 @@ class Learner:
         if st.get("run_uuid") is not None:
             self.run_uuid = str(st["run_uuid"])
         self.model.load_numpy_state(st["weights"])
+        self.updater.load_parameters()
         self.updater.load_optimizer_state(st["optimizer"])
         self.obs_rms.load_state(st["obs_rms"])
         self.norm_history = {int(k): dict(v) for k, v in st["norm_history"].items()}

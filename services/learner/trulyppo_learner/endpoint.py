@@ -140,7 +140,31 @@ def chunk_spec(cfg: TrainConfig, run_id: str, max_bytes: int) -> wire.ChunkSpec:
         max_steps=max(cfg.steps_per_env, 4096),
         max_envs=1024,
         max_bytes=max_bytes,
+        obs_shape=spec.obs_shape,
+        game_episodes=spec.is_cnn,
     )
+
+
+def typical_chunk_bytes(cfg: TrainConfig, spec: wire.ChunkSpec) -> int:
+    """The encoded size of one actor's chunk without truncations: its observations (one byte
+    per pixel for frames, 8 per float) and ~8 bytes per other number."""
+    t, v = cfg.steps_per_env, cfg.envs_per_actor
+    obs = spec.obs_dim * (1 if spec.image else 8)
+    act = spec.act_dim if spec.action_kind == wire.ACTION_BOX else 1
+    return t * v * (obs + 8 * (act + spec.dist_param_dim + 6)) + v * (obs + 16) + 4096
+
+
+def check_chunk_fits(cfg: TrainConfig, spec: wire.ChunkSpec) -> None:
+    """Refuse at start a layout whose chunks the transport would refuse to carry (the actors
+    would otherwise fail on every chunk): Atari frames are ~28 KB per sample."""
+    need = typical_chunk_bytes(cfg, spec)
+    if need > spec.max_bytes:
+        raise ConfigError(
+            f"one actor's chunk ({cfg.envs_per_actor} envs x {cfg.steps_per_env} steps) is "
+            f"~{need / 2**20:.1f} MiB, over the transport's message limit of "
+            f"{spec.max_bytes / 2**20:.1f} MiB: raise --max-message-mb or use fewer "
+            "envs per actor (more actors) or fewer steps per env"
+        )
 
 
 # --- link health -----------------------------------------------------------------------------
@@ -217,6 +241,7 @@ class LearnerEndpoint:
         self.seq = wire.SequenceTracker() if seq is None else seq
         self.metrics = metrics
         self.chunk_spec = chunk_spec(cfg, run_id, opts.max_message_bytes)
+        check_chunk_fits(cfg, self.chunk_spec)
         self.owned_env_ids = set(range(cfg.num_envs))
         #: external actors admitted: actor id -> monotonic time of their last accepted chunk
         self.external: OrderedDict[str, float] = OrderedDict()

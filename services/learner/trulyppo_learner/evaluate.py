@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from trulyppo.envs import make_env, probe_env
+from trulyppo.envs import make_env, policy_spec_for, probe_env
 from trulyppo.normalize import CLIP, EPS
-from trulyppo.policy import NumpyPolicy, PolicySpec
+from trulyppo.policy import NumpyPolicy, PolicySpec, TorchPolicy, inference_policy
 from trulyppo_learner import checkpoint
 
 #: evaluation episode seeds start here (training envs use seed + env index, far below)
@@ -64,7 +64,8 @@ class PolicyEvaluator:
     ):
         """``env``: an env of ``env_id`` made by the caller (one that renders, for videos)."""
         self.spec = spec
-        self.env = env if env is not None else make_env(env_id)
+        # an Atari game is evaluated whole with its raw score (no episodic life, no clipping)
+        self.env = env if env is not None else make_env(env_id, training=False)
         info = probe_env(env_id)
         # the same action path as the run's actors (TrainConfig.clip_actions)
         box_clip = spec.is_box and clip_actions
@@ -73,7 +74,7 @@ class PolicyEvaluator:
 
     def run(
         self,
-        state: Mapping[str, np.ndarray] | NumpyPolicy,
+        state: Mapping[str, np.ndarray] | NumpyPolicy | TorchPolicy,
         obs_norm: Mapping[str, np.ndarray] | None,
         episodes: int,
         seed: int,
@@ -82,7 +83,11 @@ class PolicyEvaluator:
         """``episodes`` greedy episodes of the weights ``state``; episode k resets with
         ``seed + k``. ``obs_norm`` None or empty: the observations are used raw. ``on_frame(k)``
         is called after the reset and after every step of episode k (to render it)."""
-        policy = state if isinstance(state, NumpyPolicy) else NumpyPolicy(self.spec, state)
+        policy = (
+            state
+            if isinstance(state, NumpyPolicy | TorchPolicy)
+            else inference_policy(self.spec, state)
+        )
         if obs_norm:
             # normalize_obs's arithmetic with the sqrt hoisted (as the actors do)
             mean = np.asarray(obs_norm["mean"], np.float64)
@@ -94,7 +99,7 @@ class PolicyEvaluator:
                 on_frame(k)
             total, length, done = 0.0, 0, False
             while not done:
-                x = np.asarray(obs, np.float64).reshape(-1)
+                x = np.asarray(obs) if self.spec.is_cnn else np.asarray(obs, np.float64).ravel()
                 if obs_norm:
                     x = np.clip((x - mean) / denom, -CLIP, CLIP)
                 a = policy.greedy(x)
@@ -118,21 +123,18 @@ def eval_seed(run_seed: int, update: int, episodes: int) -> int:
     return EVAL_SEED_BASE + run_seed * 1_000_003 + update * episodes
 
 
-def load_policy(run_dir: Path) -> tuple[NumpyPolicy, dict[str, np.ndarray] | None, dict, int]:
+def load_policy(
+    run_dir: Path,
+) -> tuple[NumpyPolicy | TorchPolicy, dict[str, np.ndarray] | None, dict, int]:
     """(policy, normaliser state or None, config, policy version) from the latest checkpoint."""
     _, st = checkpoint.load_latest(run_dir)
     cfg = st["config"]
-    info = probe_env(cfg["env_id"])
-    spec = PolicySpec(
-        info.obs_dim,
-        info.action_kind,
-        info.act_dim,
-        tuple(cfg["hidden"]),
-        float(cfg["init_log_std"]),
+    spec = policy_spec_for(
+        probe_env(cfg["env_id"]), tuple(cfg["hidden"]), float(cfg["init_log_std"])
     )
     version = int(st["policy_version"])
     norm = st["norm_history"][str(version)] if cfg["normalize_obs"] else None
-    return NumpyPolicy(spec, st["weights"]), norm, cfg, version
+    return inference_policy(spec, st["weights"]), norm, cfg, version
 
 
 def evaluate(run_dir: Path, episodes: int, seed: int, video_dir: Path | None = None) -> EvalResult:

@@ -1,0 +1,75 @@
+"""Atari learns (issue 13, slow tier): Breakout with truly-ppo and the paper's Atari preset,
+through the whole service (`trulyppo train`: Ray actors, Zenoh, the CNN learner), on a budget a
+2-core machine runs in ~30 minutes, must clearly beat a random policy measured here on the
+same env and wrappers.
+
+The budget is 200k env steps (the preset's 10M is ~18 h here); lr, epsilon/delta and the value
+clip anneal over the budget as they would over 10M. The run directory is kept under pytest's
+basetemp (``--basetemp DIR`` to find it: its episodes.jsonl is the learning curve).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from trulyppo.atari import GAME_EPISODE
+from trulyppo.envs import make_env
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(4 * 3600)]
+
+ENV = "ALE/Breakout-v5"
+BUDGET = 200_000
+#: the last this many games are the trained policy's score
+LAST_GAMES = 30
+
+
+def random_scores(games: int, seed: int = 123) -> list[float]:
+    """Raw full-game scores of uniformly random actions, through the training wrappers."""
+    env = make_env(ENV)
+    rng = np.random.default_rng(seed)
+    out: list[float] = []
+    env.reset(seed=seed)
+    for _ in range(games * 20_000):  # bounded: a random Breakout game is ~200 steps
+        _, _, term, trunc, info = env.step(int(rng.integers(env.action_space.n)))
+        if GAME_EPISODE in info:
+            out.append(float(info[GAME_EPISODE]["r"]))
+            if len(out) == games:
+                break
+        if term or trunc:
+            env.reset()
+    env.close()
+    assert len(out) == games
+    return out
+
+
+def test_breakout_beats_random_clearly(tmp_path: Path) -> None:
+    run_dir = tmp_path / "breakout-truly-ppo"
+    cmd = [
+        sys.executable, "-m", "trulyppo_app.cli", "train", "--env", ENV,
+        "--surrogate", "truly-ppo", "--total-steps", str(BUDGET), "--seed", "0",
+        "--run-dir", str(run_dir), "--metrics-port", "0", "--checkpoint-every", "50",
+    ]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=4 * 3600, env=os.environ)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    games = [json.loads(x) for x in (run_dir / "episodes.jsonl").read_text().splitlines()]
+    scores = [g["return"] for g in games]
+    assert len(scores) >= 2 * LAST_GAMES, len(scores)
+    first, last = np.mean(scores[:LAST_GAMES]), np.mean(scores[-LAST_GAMES:])
+    rand = np.mean(random_scores(LAST_GAMES))
+    curve = [
+        (g["env_steps"], round(float(np.mean(scores[max(0, i - 29) : i + 1])), 2))
+        for i, g in enumerate(games)
+        if i % 50 == 0
+    ]
+    msg = f"random {rand:.2f}, first {first:.2f}, last {last:.2f}; curve {curve}"
+    print(msg)
+    assert last >= 3.0 * rand, msg
+    assert last >= rand + 3.0, msg
+    assert last >= 2.0 * first, msg
