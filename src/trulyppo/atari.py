@@ -52,13 +52,14 @@ def is_atari_id(env_id: str) -> bool:
     return env_id.startswith("ALE/") or _NO_FRAMESKIP_V4.fullmatch(env_id) is not None
 
 
-def make_atari(env_id: str, training: bool = True) -> gym.Env:
+def make_atari(env_id: str, training: bool = True, render_mode: str | None = None) -> gym.Env:
     """The preprocessed Atari env of ``env_id`` (see the module docstring).
 
     ``training=True`` adds episodic life and reward clipping (what the learner sees);
     ``training=False`` is evaluation's version (whole games, raw rewards). Both report the raw
-    game score in ``info[GAME_EPISODE]``. Unknown ids and missing ROMs raise gymnasium's errors
-    (``gymnasium.error.Error``); so does an id that is not an Atari id."""
+    game score in ``info[GAME_EPISODE]``. ``render_mode="rgb_array"``: ``render()`` returns the
+    full colour screen (``trulyppo eval --video``). Unknown ids and missing ROMs raise
+    gymnasium's errors (``gymnasium.error.Error``); so does an id that is not an Atari id."""
     if not is_atari_id(env_id):
         raise gym.error.Error(
             f"{env_id!r} is not an Atari id (ALE/<Game>-v5, <Game>NoFrameskip-v4)"
@@ -68,6 +69,8 @@ def make_atari(env_id: str, training: bool = True) -> gym.Env:
     gym.register_envs(ale_py)
     # v5 ids skip 4 frames themselves; AtariPreprocessing does the skipping (with its max-pool)
     kwargs: dict[str, Any] = {"frameskip": 1} if env_id.startswith("ALE/") else {}
+    if render_mode is not None:
+        kwargs["render_mode"] = render_mode
     return _preprocess(gym.make(env_id, **kwargs), training)
 
 

@@ -15,6 +15,12 @@ Modes (poisoning, an insider with the run key: --key-file):
            plus a flood of valid-looking (modest) chunks, to skew the normalisers, exhaust the
            step budget and grow the reward scaler's per-env state
 
+Modes (Atari frames, an insider with the run key: --key-file):
+  frames   publishes correctly signed external chunks of an Atari run that break the frame
+           schema in valid-looking ways: frames as float32 (in range 0-255), cropped frames,
+           frames flattened to [T, V, obs_dim], and whole-game episode records at steps where
+           nothing ended (a fake learning curve)
+
 Modes (actors):
   impersonate  learns the Ray actors' incarnation ids off the bus and then (a) publishes their
            genuine captured chunks re-labelled as a new incarnation of the same slot
@@ -167,9 +173,53 @@ def _poison(
         pub.undeclare()
 
 
+def _frames(
+    session: zenoh.Session, a: argparse.Namespace, end: float, period: float, sent: dict
+) -> None:
+    from trulyppo.chunk import Chunk
+
+    real = runkey.read_key_file(a.key_file)
+    rng = np.random.default_rng(0)
+    t, v = 8, 1
+    base = Chunk(
+        run_id=a.run_id, actor_id="ext-frames", seq=0, policy_version=0,
+        env_ids=np.array([9_000_000], np.int64),
+        obs=rng.integers(0, 256, (t, v, 4, 84, 84), dtype=np.uint8),
+        actions=rng.integers(0, 4, (t, v)), logp=np.full((t, v), -np.log(4.0)),
+        dist_params=np.zeros((t, v, 4)), values=np.zeros((t, v)), rewards=np.zeros((t, v)),
+        terminated=np.zeros((t, v), bool), truncated=np.zeros((t, v), bool),
+        final_index=np.zeros(0, np.int64), final_obs=np.zeros((0, 4, 84, 84), np.uint8),
+        final_values=np.zeros(0), bootstrap_obs=np.zeros((v, 4, 84, 84), np.uint8),
+        bootstrap_values=np.zeros(v),
+    )  # fmt: skip
+    variants = {
+        "float_frames": {"obs": base.obs.astype(np.float32)},
+        "cropped_frames": {"obs": np.ascontiguousarray(base.obs[..., :80])},
+        "flat_frames": {"obs": base.obs.reshape(t, v, -1)},
+        "fake_game": {
+            "episode_returns": np.array([864.0]),
+            "episode_lengths": np.array([400], np.int64),
+            "episode_end_t": np.array([3], np.int64),
+        },
+    }
+    aid = "ext-frames"
+    pub = session.declare_publisher(transport.traj_key(a.run_id, aid))
+    n = 0
+    while _running(end):
+        for name, change in variants.items():
+            n += 1
+            chunk = dataclasses.replace(base, seq=n, **change)
+            pub.put(wire.encode_chunk(chunk, runkey.external_actor_key(real, aid)))
+            sent[name] = sent.get(name, 0) + 1
+        time.sleep(period)
+    pub.undeclare()
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser()
-    p.add_argument("mode", choices=["forge", "replay", "insider", "impersonate", "poison"])
+    p.add_argument(
+        "mode", choices=["forge", "replay", "insider", "impersonate", "poison", "frames"]
+    )
     p.add_argument("--steps", type=int, default=256, help="poison: steps per chunk")
     p.add_argument("--connect", required=True)
     p.add_argument("--run-id", required=True)
@@ -220,6 +270,8 @@ def main(argv: list[str] | None = None) -> int:
             _impersonate(session, a, end, period, sent)
         elif a.mode == "poison":
             _poison(session, a, end, period, sent)
+        elif a.mode == "frames":
+            _frames(session, a, end, period, sent)
         else:
             real = runkey.read_key_file(a.key_file)
             inbox = transport.BoundedInbox(capacity=4)

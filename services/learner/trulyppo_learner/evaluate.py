@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from trulyppo import wire
 from trulyppo.envs import make_env, policy_spec_for, probe_env
 from trulyppo.normalize import CLIP, EPS
 from trulyppo.policy import NumpyPolicy, PolicySpec, TorchPolicy, inference_policy
@@ -156,7 +157,9 @@ def evaluate(run_dir: Path, episodes: int, seed: int, video_dir: Path | None = N
     env = video.make_render_env(env_id)
     ev = PolicyEvaluator(env_id, policy.spec, clip, env=env)
     fps = float(env.metadata.get("render_fps") or 30)
-    videos = video.EpisodeVideos(video_dir, f"{env_id}-v{version}-seed{seed}", fps)
+    # a file name, not a path: "ALE/Breakout-v5" -> "ALE_Breakout-v5"
+    name = wire.id_part(env_id, max_len=200)
+    videos = video.EpisodeVideos(video_dir, f"{name}-v{version}-seed{seed}", fps)
     grab = video.render_frame(env)
     try:
         eps = ev.run(policy, norm, episodes, seed, on_frame=lambda k: videos.frame(k, grab()))

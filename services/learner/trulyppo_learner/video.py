@@ -52,6 +52,10 @@ def make_render_env(env_id: str, size: tuple[int, int] = DEFAULT_SIZE) -> Any:
     use_headless_gl()
     import gymnasium as gym
 
+    from trulyppo.atari import is_atari_id, make_atari
+
+    if is_atari_id(env_id):  # the preprocessed game the policy plays, filmed in colour
+        return make_atari(env_id, training=False, render_mode="rgb_array")
     try:
         env = gym.make(env_id, render_mode="rgb_array", width=size[0], height=size[1])
     except TypeError:  # not a MuJoCo env: no width/height arguments
