@@ -84,7 +84,7 @@ RUN_ID = "bench-atari"
 # trulyppo's Atari preset (what the runs use) and how SB3's settings compare
 # --------------------------------------------------------------------------------------------
 def trulyppo_preset(env_id: str) -> Any:
-    """trulyppo's ``ppo`` TrainConfig for a Discrete (Atari) env with 2 actors x 4 envs."""
+    """trulyppo's ``ppo`` TrainConfig for an Atari env (its preset) with 2 actors x 4 envs."""
     from trulyppo.config import build_config
 
     return build_config(
@@ -93,9 +93,8 @@ def trulyppo_preset(env_id: str) -> Any:
             "surrogate": "ppo",
             "actors": ACTORS,
             "envs_per_actor": ENVS_PER_ACTOR,
-        },
-        discrete=True,
-    )
+        }
+    )  # the env is probed: its frames pick the Atari preset, as the CLI does
 
 
 def config_notes(cfg: Any) -> list[str]:

@@ -31,7 +31,7 @@ BLAS thread. How it differs from trulyppo's ``ppo`` Atari preset with the same n
   schedule, but SB3 takes the plain MSE of the clipped prediction, not PPO2's
   ``max(unclipped, clipped)``; and its value loss has no 1/2 (``vf_coef`` weighs it twice);
 - advantages are normalised per minibatch (trulyppo: over the batch);
-- no reward scaling on top of the sign clip (the preset has ``normalize_reward``);
+- no reward scaling on top of the sign clip (the Atari preset has none either);
 - SB3 computes the annealing fraction after each rollout, so the first update already runs at
   ``(1 - 1024/steps)`` of the initial rates (baselines: the full rate).
 
