@@ -306,6 +306,25 @@ class ProcSampler:
         return at(t1) - at(t0)
 
 
+def process_result(
+    ok: bool, rc: int, wall: float, sampler: ProcSampler | None, log_path: Path
+) -> dict[str, Any]:
+    """What every benchmark records of a finished worker process: success, its wall time and
+    what the sampler saw (peak RSS, other processes' cores, the tree's CPU); a failure also
+    keeps the log's tail."""
+    res: dict[str, Any] = {
+        "ok": ok,
+        "returncode": rc,
+        "process_wall_s": wall,
+        "peak_rss_mb": sampler.peak_mb if sampler else math.nan,
+        "other_cores_during": sampler.other_cores if sampler else math.nan,
+        "tree_cpu_s": sampler.tree_cpu_s if sampler else math.nan,
+    }
+    if not ok:
+        res["log_tail"] = tail(log_path)
+    return res
+
+
 def run_logged(
     cmd: Sequence[str],
     log_path: Path,
@@ -474,18 +493,10 @@ def run_trulyppo(
         env["PYTHONPATH"] = os.pathsep.join(p for p in (src, env.get("PYTHONPATH")) if p)
     rc, t_launch, wall, sampler = run_logged(cmd, work / f"{name}.log", timeout, env)
     recs = read_updates(run_dir)
-    res: dict[str, Any] = {
-        "ok": rc == 0 and bool(recs),
-        "returncode": rc,
-        "process_wall_s": wall,
-        "updates": len(recs),
-        "peak_rss_mb": sampler.peak_mb if sampler else math.nan,
-        "rss_samples": sampler.samples if sampler else [],
-        "other_cores_during": sampler.other_cores if sampler else math.nan,
-        "tree_cpu_s": sampler.tree_cpu_s if sampler else math.nan,
-    }
+    res = process_result(rc == 0 and bool(recs), rc, wall, sampler, work / f"{name}.log")
+    res["updates"] = len(recs)
+    res["rss_samples"] = sampler.samples if sampler else []
     if not res["ok"]:
-        res["log_tail"] = tail(work / f"{name}.log")
         return res
     cfg_path = run_dir / "config.yaml"
     t_clock0 = cfg_path.stat().st_mtime if cfg_path.exists() else math.nan

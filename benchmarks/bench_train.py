@@ -230,16 +230,8 @@ def run_baseline(
         str(seed),
     ]
     rc, t_launch, wall, sampler = C.run_logged(cmd, work / f"{name}.log", timeout, C.bench_env())
-    res: dict[str, Any] = {
-        "ok": rc == 0 and out.exists(),
-        "returncode": rc,
-        "process_wall_s": wall,
-        "peak_rss_mb": sampler.peak_mb if sampler else math.nan,
-        "other_cores_during": sampler.other_cores if sampler else math.nan,
-        "tree_cpu_s": sampler.tree_cpu_s if sampler else math.nan,
-    }
+    res = C.process_result(rc == 0 and out.exists(), rc, wall, sampler, work / f"{name}.log")
     if not res["ok"]:
-        res["log_tail"] = C.tail(work / f"{name}.log")
         return res
     d = json.loads(out.read_text())
     ends = d["iteration_end"]

@@ -180,3 +180,20 @@ def test_image_spec_rules() -> None:
     # the size bound counts frames at one byte per pixel
     small = _chunk_spec(max_steps=128, max_envs=4).encoded_size_bound()
     assert 2 * 128 * 4 * math.prod(FRAMES) < small < 3 * 128 * 4 * math.prod(FRAMES)
+
+
+def test_a_layout_whose_chunks_cannot_travel_is_refused_at_start() -> None:
+    """8 envs x 128 steps of frames is ~29 MB, over the 16 MiB default message limit: the
+    learner says so before starting any actor (they would fail on every chunk)."""
+    from trulyppo.config import build_config
+    from trulyppo.errors import ConfigError
+    from trulyppo_learner.endpoint import check_chunk_fits, chunk_spec, typical_chunk_bytes
+
+    ok = build_config({"env_id": ENV})  # the preset: 2 actors x 4 envs
+    spec = chunk_spec(ok, "atari", 16 << 20)
+    check_chunk_fits(ok, spec)
+    assert 14e6 < typical_chunk_bytes(ok, spec) < 16 << 20  # ~14.6 MB, measured 14,586,532
+    big = build_config({"env_id": ENV, "actors": 1, "envs_per_actor": 8})
+    with pytest.raises(ConfigError, match=r"~2\d\.\d MiB.*--max-message-mb"):
+        check_chunk_fits(big, chunk_spec(big, "atari", 16 << 20))
+    check_chunk_fits(big, chunk_spec(big, "atari", 32 << 20))
