@@ -14,7 +14,7 @@ from typing import Any
 
 from trulyppo import settings, wire
 from trulyppo.config import TrainConfig
-from trulyppo.envs import policy_spec_for, probe_env
+from trulyppo.envs import probe_env
 from trulyppo.errors import ConfigError
 from trulyppo.policy import PolicySpec
 from trulyppo.settings import setting
@@ -107,7 +107,7 @@ class ActorSettings:
             clip_actions=cfg.clip_actions,
             run_key=run_key.hex(),
             actor_key="" if actor_key is None else actor_key.hex(),
-            obs_shape=policy_spec_for(info, cfg.hidden, cfg.init_log_std).obs_shape,
+            obs_shape=info.frame_shape,
         )
 
 

@@ -38,6 +38,12 @@ class EnvInfo:
         """uint8 frames [C, H, W]: the CNN policy, uint8 on the wire, no obs normalisation."""
         return self.obs_dtype == "uint8" and len(self.obs_shape) == 3
 
+    @property
+    def frame_shape(self) -> tuple[int, ...]:
+        """``PolicySpec.obs_shape`` / ``ChunkSpec.obs_shape``: [C, H, W] of image frames, ()
+        for vector observations."""
+        return self.obs_shape if self.is_image else ()
+
 
 def make_env(env_id: str, training: bool = True):  # type: ignore[no-untyped-def]  # untyped
     """gymnasium.make with a one-line EnvError for unknown ids or missing dependencies.
@@ -121,5 +127,5 @@ def policy_spec_for(info: EnvInfo, hidden: tuple[int, ...], init_log_std: float)
         info.act_dim,
         tuple(hidden),
         init_log_std,
-        obs_shape=info.obs_shape if info.is_image else (),
+        obs_shape=info.frame_shape,
     )

@@ -150,6 +150,19 @@ def _nature_cnn(spec: PolicySpec) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+#: samples per forward pass when a whole batch is evaluated without gradients
+FORWARD_SLICE = 1024
+
+
+def as_tensor(
+    a: np.ndarray, dtype: torch.dtype, device: torch.device | str = "cpu"
+) -> torch.Tensor:
+    """A numpy batch array as a tensor on ``device``: floats in ``dtype``, integers (actions,
+    uint8 frames) as they are."""
+    t = torch.from_numpy(np.ascontiguousarray(a))
+    return (t.to(dtype) if t.is_floating_point() else t).to(device)
+
+
 def _mlp(sizes: list[int]) -> nn.Sequential:
     layers: list[nn.Module] = []
     for i in range(len(sizes) - 1):
@@ -252,6 +265,19 @@ class ActorCritic(nn.Module):
         x = obs.reshape(-1, *self.spec.obs_shape).to(self.flat.dtype) / 255.0
         out: torch.Tensor = self.trunk(x)
         return out
+
+    def heads_numpy(
+        self, obs: np.ndarray, device: torch.device | str = "cpu"
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`heads` of a numpy batch without gradients, ``FORWARD_SLICE`` samples at a
+        time (bounds the CNN's activations); floats are taken in the model's dtype."""
+        dist, values = [], []
+        with torch.no_grad():
+            for i in range(0, max(len(obs), 1), FORWARD_SLICE):
+                d, v = self.heads(as_tensor(obs[i : i + FORWARD_SLICE], self.flat.dtype, device))
+                dist.append(d.cpu().numpy())
+                values.append(v.cpu().numpy())
+        return np.concatenate(dist), np.concatenate(values)
 
     def heads(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(distribution parameters, values) with one pass through a shared trunk."""
@@ -456,9 +482,6 @@ class TorchPolicy:
     convolutions are where the time goes, so numpy would gain nothing). The same interface as
     :class:`NumpyPolicy` for Discrete actions."""
 
-    #: frames per forward at most (bounds the activations' memory for long evaluations)
-    MAX_BATCH = 512
-
     def __init__(self, spec: PolicySpec, state: Mapping[str, np.ndarray]):
         if not spec.is_cnn:
             raise ValueError("TorchPolicy runs the CNN policy; vector policies use NumpyPolicy")
@@ -466,21 +489,18 @@ class TorchPolicy:
         dtype = np.asarray(state["pi.weight"]).dtype
         self.dtype = dtype
         self.net = ActorCritic(spec, dtype=torch.float64 if dtype == np.float64 else torch.float32)
-        self.net.load_numpy_state(state)
         self.net.requires_grad_(False)
         self.n_out = spec.act_dim
+        self.load_weights(state)
+
+    def load_weights(self, state: Mapping[str, np.ndarray]) -> None:
+        """New weights into the same network (building one costs ~0.4 s of orthogonal init
+        that the weights would overwrite; actors swap weights every policy version)."""
+        self.net.load_numpy_state(state)
 
     def forward(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Frames [V, C, H, W] or [V, C*H*W] -> (logits [V, n], values [V])."""
-        x = torch.from_numpy(np.ascontiguousarray(obs))
-        n = x.shape[0]
-        logits, values = [], []
-        with torch.inference_mode():
-            for i in range(0, max(n, 1), self.MAX_BATCH):
-                lg, v = self.net.heads(x[i : i + self.MAX_BATCH])
-                logits.append(lg.numpy())
-                values.append(v.numpy())
-        return np.concatenate(logits), np.concatenate(values)
+        return self.net.heads_numpy(obs)
 
     def value(self, obs: np.ndarray) -> np.ndarray:
         return self.forward(obs)[1]
@@ -498,7 +518,20 @@ class TorchPolicy:
 
 
 def inference_policy(
-    spec: PolicySpec, state: Mapping[str, np.ndarray]
+    spec: PolicySpec,
+    state: Mapping[str, np.ndarray],
+    previous: NumpyPolicy | TorchPolicy | None = None,
 ) -> NumpyPolicy | TorchPolicy:
-    """The actors' and the evaluator's forward for these weights: numpy MLP or torch CNN."""
-    return TorchPolicy(spec, state) if spec.is_cnn else NumpyPolicy(spec, state)
+    """The actors' and the evaluator's forward for these weights: numpy MLP or torch CNN.
+    ``previous``: the policy these weights replace; a CNN of the same spec and dtype is
+    reused (its weights overwritten) instead of built again."""
+    if not spec.is_cnn:
+        return NumpyPolicy(spec, state)
+    if (
+        isinstance(previous, TorchPolicy)
+        and previous.spec == spec
+        and previous.dtype == np.asarray(state["pi.weight"]).dtype
+    ):
+        previous.load_weights(state)
+        return previous
+    return TorchPolicy(spec, state)

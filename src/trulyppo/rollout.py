@@ -162,7 +162,7 @@ class Collector:
         self, version: int, state: Mapping[str, np.ndarray], obs_norm: Mapping[str, np.ndarray]
     ) -> None:
         """Swap in new weights; called between chunks only."""
-        self.policy = inference_policy(self.spec, state)
+        self.policy = inference_policy(self.spec, state, previous=self.policy)
         if obs_norm:
             mean = np.asarray(obs_norm["mean"], np.float64)
             var = np.asarray(obs_norm["var"], np.float64)

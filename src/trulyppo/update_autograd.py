@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from trulyppo.distributions import Array
-from trulyppo.policy import ActorCritic, entropy, kl_divergence, log_prob
+from trulyppo.policy import ActorCritic, as_tensor, entropy, kl_divergence, log_prob
 from trulyppo.surrogates import Surrogate
 from trulyppo.update_base import (
     Batch,
@@ -25,10 +25,6 @@ from trulyppo.update_base import (
 )
 
 _FIELDS = ("obs", "actions", "logp_old", "dist_old", "values_old", "returns", "adv")
-
-
-#: samples per forward pass when the whole batch is evaluated (bounds the CNN's activations)
-FORWARD_CHUNK = 1024
 
 
 class AutogradUpdater(Updater):
@@ -61,30 +57,13 @@ class AutogradUpdater(Updater):
         for g in self.opt.param_groups:
             g["lr"] = lr
 
-    def _tensor(self, a: np.ndarray) -> torch.Tensor:
-        """A batch array as a tensor on the update's device (floats in the model's dtype)."""
-        arr = np.asarray(a)
-        if arr.dtype.kind == "f":
-            arr = arr.astype(self.model.flat.numpy().dtype, copy=False)
-        return torch.from_numpy(np.ascontiguousarray(arr)).to(self.device)
-
     def forward(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        dist, values = [], []
-        with torch.no_grad():
-            for i in range(0, max(len(obs), 1), FORWARD_CHUNK):
-                d, v = self.net.heads(self._tensor(obs[i : i + FORWARD_CHUNK]))
-                dist.append(d.cpu().numpy())
-                values.append(v.cpu().numpy())
-        return np.concatenate(dist), np.concatenate(values)
+        return self.net.heads_numpy(obs, self.device)
 
     def _sync_to_host(self) -> None:
         """The device copy's trained parameters into the model's flat buffer."""
         if self.net is not self.model:
-            with torch.no_grad():
-                for p_host, p_dev in zip(
-                    self.model.parameters(), self.net.parameters(), strict=True
-                ):
-                    p_host.copy_(p_dev.detach().cpu())
+            _copy_parameters(self.net, self.model)
 
     def _losses(
         self, t: Mapping[str, torch.Tensor], idx: torch.Tensor, surrogate: Surrogate
@@ -109,7 +88,8 @@ class AutogradUpdater(Updater):
     def update(self, batch: Batch, surrogate: Surrogate, rng: np.random.Generator) -> UpdateStats:
         s = self.settings
         b = batch.cast(self.model.flat.numpy().dtype)
-        t = {k: self._tensor(getattr(b, k)) for k in _FIELDS}
+        dtype = self.model.flat.dtype
+        t = {k: as_tensor(getattr(b, k), dtype, self.device) for k in _FIELDS}
         params = list(self.net.parameters())
         pl_sum = vl_sum = mf_sum = gn_sum = 0.0
         steps = 0
@@ -192,8 +172,11 @@ class AutogradUpdater(Updater):
 
     def load_parameters(self) -> None:
         if self.net is not self.model:
-            with torch.no_grad():
-                for p_host, p_dev in zip(
-                    self.model.parameters(), self.net.parameters(), strict=True
-                ):
-                    p_dev.copy_(p_host.detach().to(self.device))
+            _copy_parameters(self.model, self.net)
+
+
+def _copy_parameters(src: torch.nn.Module, dst: torch.nn.Module) -> None:
+    """Every parameter of ``src`` into the same parameter of ``dst`` (across devices)."""
+    with torch.no_grad():
+        for p_src, p_dst in zip(src.parameters(), dst.parameters(), strict=True):
+            p_dst.copy_(p_src.detach().to(p_dst.device))

@@ -376,6 +376,23 @@ class ChunkSpec:
             raise ValueError(f"obs_shape {self.obs_shape} must be positive with prod obs_dim")
 
     @property
+    def obs_bytes(self) -> int:
+        """Bytes of one observation on the wire: one per pixel for frames, float64 vectors."""
+        return self.obs_dim * (1 if self.image else 8)
+
+    @property
+    def act_width(self) -> int:
+        """Numbers per action: the Box dimension, or one category."""
+        return self.act_dim if self.action_kind == ACTION_BOX else 1
+
+    def typical_size(self, steps: int, envs: int) -> int:
+        """The encoded size of a chunk of ``steps`` x ``envs`` without truncations (the usual
+        case; :meth:`encoded_size_bound` is the worst one): the observations and ~8 bytes per
+        other number."""
+        per_step = self.obs_bytes + 8 * (self.act_width + self.dist_param_dim + 6)
+        return steps * envs * per_step + envs * (self.obs_bytes + 16) + 4096
+
+    @property
     def image(self) -> bool:
         """Observations are uint8 frames of ``obs_shape``."""
         return bool(self.obs_shape)
@@ -388,11 +405,10 @@ class ChunkSpec:
     def encoded_size_bound(self) -> int:
         """Worst-case encoded size of a valid chunk of this spec (all-float64/int64, T and V at
         their maxima, every step truncated and ending an episode). Use it to size ``max_bytes``."""
-        t, v, o = self.max_steps, self.max_envs, self.obs_dim
+        t, v = self.max_steps, self.max_envs
         tv = t * v
-        obs_bytes = o * (1 if self.image else 8)  # one observation
-        act = self.act_dim if self.action_kind == ACTION_BOX else 1
-        per_step = act + self.dist_param_dim + 3  # actions, dist, logp, values, rewards
+        obs_bytes = self.obs_bytes
+        per_step = self.act_width + self.dist_param_dim + 3  # actions, dist, logp, values, rewards
         per_step += 2  # final_index, final_values (K = T*V)
         per_step += 3  # episode returns, lengths, end_t (E = T*V)
         # 8 bytes per number + obs, final_obs per step, bootstrap obs + env_ids, values; bools

@@ -16,13 +16,11 @@ basetemp (``--basetemp DIR`` to find it: its episodes.jsonl is the learning curv
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from tests.cli_runner import run_process
 
 from trulyppo.atari import GAME_EPISODE
 from trulyppo.envs import make_env
@@ -57,12 +55,12 @@ def random_scores(games: int, seed: int = 123) -> list[float]:
 
 def test_breakout_beats_random_clearly(tmp_path: Path) -> None:
     run_dir = tmp_path / f"breakout-{SURROGATE}"
-    cmd = [
-        sys.executable, "-m", "trulyppo_app.cli", "train", "--env", ENV,
-        "--surrogate", SURROGATE, "--total-steps", str(BUDGET), "--seed", "0",
-        "--run-dir", str(run_dir), "--metrics-port", "0", "--checkpoint-every", "50",
+    args = [
+        "train", "--env", ENV, "--surrogate", SURROGATE, "--total-steps", str(BUDGET),
+        "--seed", "0", "--run-dir", str(run_dir), "--metrics-port", "0",
+        "--checkpoint-every", "50",
     ]  # fmt: skip
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=4 * 3600, env=os.environ)
+    proc = run_process(*args, cwd=tmp_path, timeout=4 * 3600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     games = [json.loads(x) for x in (run_dir / "episodes.jsonl").read_text().splitlines()]
     scores = [g["return"] for g in games]

@@ -8,10 +8,8 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
 import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +17,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import yaml
+from tests.cli_runner import run_process
 
 from trulyppo.config import DISCRETE_PRESET, DISCRETE_SURROGATE_OVERRIDES, TrainConfig
 from trulyppo.normalize import normalize_obs
@@ -57,16 +56,7 @@ RETURN_RE = re.compile(r"return (-?\d+\.\d+) \+- (\d+\.\d+) over (\d+) episodes"
 
 
 def run_cli(*args: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
-    proc = subprocess.run(
-        [sys.executable, "-m", "trulyppo_app.cli", *args],
-        cwd=cwd,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        check=False,
-    )
+    proc = run_process(*args, cwd=cwd, timeout=timeout)
     assert proc.returncode == 0, f"trulyppo {' '.join(args)} failed:\n{proc.stderr}"
     assert "Traceback" not in proc.stderr
     return proc

@@ -187,12 +187,13 @@ def test_a_layout_whose_chunks_cannot_travel_is_refused_at_start() -> None:
     learner says so before starting any actor (they would fail on every chunk)."""
     from trulyppo.config import build_config
     from trulyppo.errors import ConfigError
-    from trulyppo_learner.endpoint import check_chunk_fits, chunk_spec, typical_chunk_bytes
+    from trulyppo_learner.endpoint import check_chunk_fits, chunk_spec
 
     ok = build_config({"env_id": ENV})  # the preset: 2 actors x 4 envs
     spec = chunk_spec(ok, "atari", 16 << 20)
     check_chunk_fits(ok, spec)
-    assert 14e6 < typical_chunk_bytes(ok, spec) < 16 << 20  # ~14.6 MB, measured 14,586,532
+    # ~14.6 MB (a real one measured 14,586,532 bytes)
+    assert 14e6 < spec.typical_size(ok.steps_per_env, ok.envs_per_actor) < 16 << 20
     big = build_config({"env_id": ENV, "actors": 1, "envs_per_actor": 8})
     with pytest.raises(ConfigError, match=r"~2\d\.\d MiB.*--max-message-mb"):
         check_chunk_fits(big, chunk_spec(big, "atari", 16 << 20))

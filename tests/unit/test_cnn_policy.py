@@ -208,3 +208,17 @@ def test_the_device_copy_path_matches_training_in_place() -> None:
         torch.cat([p.detach().reshape(-1) for p in copied.net.parameters()]).numpy(),
         fresh.flat_numpy(),
     )
+
+
+def test_new_weights_reuse_the_actors_network() -> None:
+    """An actor swaps weights every version: the CNN is reused (no ~0.2-0.4 s of init), and
+    acts exactly as one built from those weights; another dtype gets a new network."""
+    a, b = ActorCritic(SPEC, seed=1).numpy_state(), ActorCritic(SPEC, seed=2).numpy_state()
+    first = inference_policy(SPEC, a)
+    again = inference_policy(SPEC, b, previous=first)
+    assert again is first
+    x = _frames(3, seed=4)
+    for got, want in zip(again.forward(x), TorchPolicy(SPEC, b).forward(x), strict=True):
+        np.testing.assert_array_equal(got, want)
+    b64 = {k: v.astype(np.float64) for k, v in b.items()}
+    assert inference_policy(SPEC, b64, previous=first) is not first

@@ -100,7 +100,7 @@ def run_standalone(args: argparse.Namespace) -> int:
         mode=msg.mode,
         zenoh=zs.to_dict(),
         run_key=key.hex(),
-        obs_shape=info.obs_shape if info.is_image else (),
+        obs_shape=info.frame_shape,
     )
     loop = ActorLoop(settings, idle_timeout=o.idle_timeout if o.idle_timeout > 0 else None)
 

@@ -145,19 +145,10 @@ def chunk_spec(cfg: TrainConfig, run_id: str, max_bytes: int) -> wire.ChunkSpec:
     )
 
 
-def typical_chunk_bytes(cfg: TrainConfig, spec: wire.ChunkSpec) -> int:
-    """The encoded size of one actor's chunk without truncations: its observations (one byte
-    per pixel for frames, 8 per float) and ~8 bytes per other number."""
-    t, v = cfg.steps_per_env, cfg.envs_per_actor
-    obs = spec.obs_dim * (1 if spec.image else 8)
-    act = spec.act_dim if spec.action_kind == wire.ACTION_BOX else 1
-    return t * v * (obs + 8 * (act + spec.dist_param_dim + 6)) + v * (obs + 16) + 4096
-
-
 def check_chunk_fits(cfg: TrainConfig, spec: wire.ChunkSpec) -> None:
     """Refuse at start a layout whose chunks the transport would refuse to carry (the actors
     would otherwise fail on every chunk): Atari frames are ~28 KB per sample."""
-    need = typical_chunk_bytes(cfg, spec)
+    need = spec.typical_size(cfg.steps_per_env, cfg.envs_per_actor)
     if need > spec.max_bytes:
         raise ConfigError(
             f"one actor's chunk ({cfg.envs_per_actor} envs x {cfg.steps_per_env} steps) is "
