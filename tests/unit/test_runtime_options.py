@@ -34,6 +34,9 @@ SAMPLES: dict[str, tuple[Any, str, Any]] = {
     "max_message_bytes": (32 << 20, "32", 32 << 20),  # flag and env in MiB
     "inbox_capacity": (8, "8", 8),
     "actor_num_cpus": (0.5, "0.5", 0.5),
+    # the YAML key also takes a mapping; every form ends as the same canonical JSON
+    "actor_resources": ({"actor_node": 1}, '{"actor_node": 1}', '{"actor_node": 1}'),
+    "actor_placement": ("spread", "spread", "spread"),
     "zenoh_username": ("u", "u", "u"),
     "zenoh_actor_username": ("a", "a", "a"),
     "zenoh_auth_dictionary": ("d.txt", "d.txt", "d.txt"),
@@ -165,6 +168,11 @@ def test_defaults_yaml_env_flags_in_that_order(
         ([], {}, "runtime_options: [1]", "runtime_options must be a mapping"),
         ([], {}, "runtime_options: {a: [1", "is not valid YAML"),
         (["--run-id", "a/b"], {}, None, "run id 'a/b' must be 1-64 characters"),
+        (["--actor-resources", "actor_node=1"], {}, None, "actor_resources must be a JSON obj"),
+        (["--actor-resources", '{"CPU": 1}'], {}, None, "CPU is one of Ray's own resources"),
+        ([], {"TRULYPPO_ACTOR_RESOURCES": '{"a": -1}'}, None, "actor_resources: a must be >="),
+        ([], {}, "runtime_options: {actor_resources: {a: x}}", "actor_resources: a must be a num"),
+        (["--actor-placement", "pack"], {}, None, "actor_placement must be one of default, spr"),
     ],
 )
 def test_a_bad_runtime_value_in_any_layer_is_one_line_and_status_2(

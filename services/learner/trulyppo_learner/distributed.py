@@ -33,6 +33,13 @@ Actor health (each slot is one Ray actor):
   from the queryable and starts its envs from their seeds (``seq`` 0: the learner forgets the
   envs' running returns; its half-finished episodes are never stitched to the old ones).
 
+Placement: each actor asks Ray for ``actor_num_cpus`` CPUs and the custom resources of
+``--actor-resources`` (so it runs only on nodes started with them), under Ray's default or SPREAD
+strategy (``--actor-placement``). Whenever a slot's incarnation first reports, the learner asks
+its process where it runs and logs the Ray node (id, address, head or not); the latest per slot
+is :attr:`DistributedRuntime.placements`. A private local runtime offers the requested
+resources itself (one node: nothing to pin, the run works as without them).
+
 Transport health: ``trulyppo_transport_degraded`` is 1 while the learner has no router (client
 mode) or while every live actor has been silent for ``DEGRADED_AFTER_S``; transitions are
 logged with the outage's duration.
@@ -53,7 +60,8 @@ import shutil
 import socket
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 from trulyppo import runkey, transport, wire
@@ -100,6 +108,7 @@ __all__ = [
     "STARTING",
     "UP",
     "DistributedRuntime",
+    "Placement",
     "RayBackend",
 ]
 
@@ -109,6 +118,28 @@ log = logging.getLogger("trulyppo.learner")
 POLL_PERIOD_S = 0.2
 #: seconds a --ray-address gets to accept a TCP connection before the run gives up
 RAY_CONNECT_TIMEOUT_S = 10.0
+#: the resource Ray gives the head node only
+HEAD_RESOURCE = "node:__internal_head__"
+#: the smallest default CPU share of an actor (when actors outnumber the CPUs)
+MIN_ACTOR_CPUS = 0.01
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where one incarnation of an actor slot runs, as its own process saw it."""
+
+    incarnation: str
+    pid: int
+    node_id: str
+    #: the node's IP (``ray.util.get_node_ip_address()`` in the actor)
+    node_ip: str
+    #: the node's raylet, ``ip:port`` (tells apart two nodes on one machine); "" if unknown
+    raylet: str = ""
+    head: bool = False
+
+    def describe(self) -> str:
+        where = self.raylet or self.node_ip
+        return f"Ray node {self.node_id} at {where} ({'head' if self.head else 'worker'} node)"
 
 
 class RayBackend:
@@ -158,6 +189,46 @@ class RayBackend:
 
         ray.kill(handle, no_restart=False)
 
+    def where(self, handle: Any) -> Any:
+        """Ask the actor's process where it runs: a reference to ``(node_id, node_ip, pid)``."""
+
+        # nested, so pickled by value: an actor's node needs no learner package installed
+        def where_am_i(_actor: Any) -> tuple[str, str, int]:
+            import os
+
+            import ray
+
+            ctx = ray.get_runtime_context()
+            return ctx.get_node_id(), ray.util.get_node_ip_address(), os.getpid()
+
+        return handle.__ray_call__.remote(where_am_i)
+
+
+def fitting_nodes(
+    nodes: Sequence[Mapping[str, Any]], resources: Mapping[str, float]
+) -> list[Mapping[str, Any]]:
+    """The alive nodes of ``ray.nodes()`` that offer every one of ``resources`` in full."""
+    return [
+        n
+        for n in nodes
+        if n.get("Alive", n.get("alive", False))
+        and all(float(n.get("Resources", {}).get(r, 0.0)) >= a for r, a in resources.items())
+    ]
+
+
+def actors_that_fit(
+    nodes: Sequence[Mapping[str, Any]], resources: Mapping[str, float], cpus: float
+) -> int:
+    """How many actors asking ``cpus`` CPUs and ``resources`` each the nodes hold at once."""
+    total = 0
+    for n in fitting_nodes(nodes, resources):
+        have = n.get("Resources", {})
+        asks = {**resources, "CPU": cpus}
+        total += min(
+            math.floor(float(have.get(r, 0.0)) / a + 1e-9) for r, a in asks.items() if a > 0
+        )
+    return total
+
 
 class DistributedRuntime:
     """Runtime of ``trulyppo train --runtime ray`` (the default)."""
@@ -201,6 +272,12 @@ class DistributedRuntime:
         self.started_ray = False
         #: the private local Ray runtime's temp dir (removed at close)
         self._ray_tmp: str | None = None
+        #: slot index -> where its latest incarnation runs (logged when it changes)
+        self.placements: dict[int, Placement] = {}
+        #: slot index -> (incarnation, pending ``where`` reference)
+        self._where: dict[int, tuple[str, Any]] = {}
+        #: slot index -> the last incarnation asked and answered (or gone before it answered)
+        self._asked: dict[int, str] = {}
         self._last_poll = -math.inf
 
     # --- the parts' state, under the names callers and tests use -----------------------------
@@ -261,6 +338,15 @@ class DistributedRuntime:
                 num_cpus=max(os.cpu_count() or 1, self.cfg.actors),
                 include_dashboard=False,
             )
+            wanted = self.opts.actor_resource_amounts
+            if wanted:
+                # one node: nothing to pin; it offers what every actor asks, so the run works
+                kw["resources"] = {r: a * self.cfg.actors for r, a in wanted.items()}
+                log.info(
+                    "local Ray runtime (no --ray-address): it offers the actors' resources %s "
+                    "itself",
+                    self.opts.actor_resources,
+                )
             ray.init(**kw)
         else:
             _check_ray_reachable(self.opts.ray_address)
@@ -275,29 +361,78 @@ class DistributedRuntime:
         self.endpoint.open()
         self.publish(weights)
         self._init_ray()
-        cpus = self.opts.actor_num_cpus
-        if cpus is None:
-            total = float(ray.available_resources().get("CPU", 1.0))
-            cpus = min(1.0, max(total / self.cfg.actors, 0.01))
+        cpus = self._actor_cpus()
+        options = self._actor_options(cpus)
         remote_cls: Any = ray.remote(self.actor_cls)
         V = self.cfg.envs_per_actor
         for a in range(self.cfg.actors):
             env_ids = tuple(range(a * V, (a + 1) * V))
             settings = self._actor_settings(a, env_ids, self._actor_zenoh(a))
-            handle = remote_cls.options(
-                num_cpus=cpus,
-                max_restarts=self.opts.actor_max_restarts,
-                max_concurrency=2,
-            ).remote(settings)
+            handle = remote_cls.options(**options).remote(settings)
             self.supervisor.add(a, env_ids, handle)
         log.info(
-            "started %d actors x %d envs (%.2f CPU each); zenoh %s",
+            "started %d actors x %d envs (%.2f CPU each%s; placement %s); zenoh %s",
             self.cfg.actors,
             V,
             cpus,
+            f", resources {self.opts.actor_resources}" if self.opts.actor_resources else "",
+            self.opts.actor_placement,
             ", ".join(self._learner_zenoh().listen or self.opts.zenoh_connect),
         )
         self.supervisor.publish_health()
+
+    def _actor_cpus(self) -> float:
+        """--actor-num-cpus, else 1 CPU, or an equal share of the CPUs the actors may use
+        (those of the nodes offering --actor-resources) when the actors outnumber them."""
+        import ray
+
+        if self.opts.actor_num_cpus is not None:
+            return self.opts.actor_num_cpus
+        wanted = self.opts.actor_resource_amounts
+        if wanted:
+            nodes = fitting_nodes(ray.nodes(), wanted)
+            total = sum(float(n.get("Resources", {}).get("CPU", 0.0)) for n in nodes)
+        else:
+            total = float(ray.available_resources().get("CPU", 1.0))
+        return min(1.0, max(total / self.cfg.actors, MIN_ACTOR_CPUS))
+
+    def _actor_options(self, cpus: float) -> dict[str, Any]:
+        """Ray's ``.options()`` of every actor; warns when they cannot all be placed now."""
+        import ray
+
+        options: dict[str, Any] = {
+            "num_cpus": cpus,
+            "max_restarts": self.opts.actor_max_restarts,
+            "max_concurrency": 2,
+        }
+        wanted = self.opts.actor_resource_amounts
+        if wanted:
+            options["resources"] = wanted
+        if self.opts.actor_placement == "spread":
+            options["scheduling_strategy"] = "SPREAD"
+        if not wanted:
+            return options
+        nodes = ray.nodes()
+        fit = actors_that_fit(nodes, wanted, cpus)
+        count = len(fitting_nodes(nodes, wanted))
+        if fit < self.cfg.actors:
+            log.warning(
+                "only %d of %d actors fit on the %d Ray node(s) offering %s (each asks %.2f CPU "
+                "and these resources); the others wait until a node with room joins the cluster",
+                fit,
+                self.cfg.actors,
+                count,
+                self.opts.actor_resources,
+                cpus,
+            )
+        else:
+            log.info(
+                "actors ask for %s: %d Ray node(s) of %d offer it",
+                self.opts.actor_resources,
+                count,
+                sum(1 for n in nodes if n.get("Alive", n.get("alive", False))),
+            )
+        return options
 
     def _actor_settings(
         self, index: int, env_ids: tuple[int, ...], zcfg: dict[str, Any]
@@ -336,6 +471,63 @@ class DistributedRuntime:
         self.health.check(now, self.endpoint.routers_ok(), self.supervisor.slots)
         self.supervisor.check(now, self.health.link_ok, self.health.link_up_at)
         self.supervisor.publish_health()
+        self._check_placements()
+
+    def _check_placements(self) -> None:
+        """Ask each newly reporting incarnation where it runs; log and keep the answer."""
+        backend = self.supervisor.backend
+        if not isinstance(backend, RayBackend):
+            return
+        for slot in self.supervisor.slots:
+            inc = slot.incarnation
+            if slot.dead or inc is None:
+                continue
+            if self._asked.get(slot.index) == inc:
+                continue
+            pending = self._where.get(slot.index)
+            if pending is None or pending[0] != inc:
+                try:
+                    self._where[slot.index] = (inc, backend.where(slot.handle))
+                except Exception as e:  # the handle is being restarted: ask its next one
+                    log.debug("actor-%d: where: %s", slot.index, e)
+                continue
+            if not backend.done([pending[1]])[0]:
+                continue
+            del self._where[slot.index]
+            self._asked[slot.index] = inc
+            self._record_placement(slot.index, inc, pending[1])
+
+    def _record_placement(self, index: int, incarnation: str, ref: Any) -> None:
+        import ray
+
+        try:
+            node_id, node_ip, pid = ray.get(ref, timeout=0)
+        except Exception as e:  # the process went away meanwhile; its successor is asked
+            log.debug("actor-%d: where: %s", index, _first_line(e))
+            return
+        node = next((n for n in _nodes() if n.get("NodeID") == node_id), {})
+        raylet = ""
+        if node:
+            raylet = f"{node.get('NodeManagerAddress', node_ip)}:{node.get('NodeManagerPort', '')}"
+        placed = Placement(
+            incarnation=incarnation,
+            pid=int(pid),
+            node_id=str(node_id),
+            node_ip=str(node_ip),
+            raylet=raylet,
+            head=HEAD_RESOURCE in node.get("Resources", {}),
+        )
+        previous = self.placements.get(index)
+        self.placements[index] = placed
+        moved = previous is not None and previous.node_id != placed.node_id
+        log.info(
+            "actor-%d (%s, pid %d) runs on %s%s",
+            index,
+            incarnation,
+            placed.pid,
+            placed.describe(),
+            f"; it ran on Ray node {previous.node_id} before" if moved and previous else "",
+        )
 
     def wait(self, timeout: float) -> transport.Message | None:
         msg = self.endpoint.inbox.get(timeout)
@@ -394,6 +586,17 @@ class DistributedRuntime:
                 ray.shutdown()
             if self._ray_tmp is not None:
                 shutil.rmtree(self._ray_tmp, ignore_errors=True)
+
+
+def _nodes() -> list[dict[str, Any]]:
+    """``ray.nodes()``, or [] when the GCS does not answer (placement logs go without it)."""
+    import ray
+
+    try:
+        return list(ray.nodes())
+    except Exception as e:
+        log.debug("ray.nodes(): %s", _first_line(e))
+        return []
 
 
 def _check_ray_reachable(address: str) -> None:

@@ -11,6 +11,8 @@ Imports no Zenoh: the CLI's parser is built from this class for every command.
 from __future__ import annotations
 
 import argparse
+import json
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +37,12 @@ GROUPS = {
     "faults": "fault tolerance",
 }
 _C, _S, _X, _F = "cluster", "security", "external", "faults"
+#: --actor-placement: Ray's DEFAULT (hybrid) or SPREAD scheduling strategy for the actors
+ACTOR_PLACEMENTS = ("default", "spread")
+#: Ray's own resources: they have their own actor options, never a custom resource's name
+RAY_OWN_RESOURCES = ("CPU", "GPU", "memory", "object_store_memory")
+#: the smallest resource amount Ray resolves (it counts in units of 1e-4)
+MIN_RESOURCE_AMOUNT = 1e-4
 
 
 @dataclass(frozen=True)
@@ -78,6 +86,17 @@ class RuntimeOptions:
     actor_num_cpus: float | None = setting(
         None, "CPUs each actor asks Ray for (none: 1, or less when actors outnumber CPUs)",
         group=_C,
+    )  # fmt: skip
+    actor_resources: str | None = setting(
+        None, "Ray custom resources each actor asks for, a JSON object, e.g. '{\"actor_node\": "
+        "1}': the actors run only on nodes that offer them (ray start --resources; a node's "
+        "own node:<ip> pins one machine). The YAML key also takes a mapping",
+        metavar="JSON", group=_C,
+    )  # fmt: skip
+    actor_placement: str = setting(
+        "default", "how Ray places the actors on the nodes that fit: default (Ray's: fill "
+        "nodes up to half their CPUs, then spread) or spread (over as many nodes as possible)",
+        metavar="{default,spread}", group=_C,
     )  # fmt: skip
     # --- security ------------------------------------------------------------------------
     zenoh_username: str | None = setting(
@@ -177,6 +196,10 @@ class RuntimeOptions:
             v = getattr(self, name)
             if isinstance(v, str | list):
                 object.__setattr__(self, name, (v,) if isinstance(v, str) else tuple(v))
+        if isinstance(self.actor_resources, Mapping):  # the YAML's mapping form
+            object.__setattr__(
+                self, "actor_resources", json.dumps(dict(self.actor_resources), default=str)
+            )
         settings.check_types(self)
         if self.actor_max_restarts < 0:
             raise ConfigError("actor_max_restarts must be >= 0")
@@ -196,12 +219,25 @@ class RuntimeOptions:
             raise ConfigError("inbox_capacity must be >= 1")
         if self.actor_num_cpus is not None and not self.actor_num_cpus > 0:
             raise ConfigError("actor_num_cpus must be > 0")
+        if self.actor_resources is not None:
+            canonical = json.dumps(parse_actor_resources(self.actor_resources), sort_keys=True)
+            object.__setattr__(self, "actor_resources", canonical)
+        if self.actor_placement not in ACTOR_PLACEMENTS:
+            raise ConfigError(
+                f"actor_placement must be one of {', '.join(ACTOR_PLACEMENTS)}, "
+                f"got {self.actor_placement!r}"
+            )
         if self.external_actors < 0:
             raise ConfigError("external_actors must be >= 0")
         if self.external_max_steps is not None and self.external_max_steps < 0:
             raise ConfigError("external_max_steps must be >= 0")
         if not (self.external_max_reward > 0 and self.external_max_obs > 0):
             raise ConfigError("external_max_reward and external_max_obs must be > 0")
+
+    @property
+    def actor_resource_amounts(self) -> dict[str, float]:
+        """``actor_resources`` as Ray's ``resources=`` of each actor ({} when unset)."""
+        return {} if self.actor_resources is None else parse_actor_resources(self.actor_resources)
 
     @classmethod
     def from_layers(
@@ -220,6 +256,36 @@ class RuntimeOptions:
         if values.get("zenoh_connect") and "zenoh_listen" not in values:
             values["zenoh_listen"] = ()  # clients of a router listen nowhere themselves
         return cls(**values)
+
+
+def parse_actor_resources(text: str) -> dict[str, float]:
+    """The ``--actor-resources`` JSON as resource name -> amount (a one-line ConfigError for
+    anything Ray would refuse, or for Ray's own resources, which have their own options)."""
+    what = "actor_resources must be a JSON object of Ray resource names to amounts"
+    try:
+        loaded = json.loads(text)
+    except ValueError as e:
+        raise ConfigError(f"{what}, e.g. '{{\"actor_node\": 1}}'; got {text!r} ({e})") from None
+    if not isinstance(loaded, dict):
+        raise ConfigError(f"{what}, e.g. '{{\"actor_node\": 1}}'; got {text!r}")
+    out: dict[str, float] = {}
+    for name, amount in loaded.items():
+        if not name or name != name.strip():
+            raise ConfigError(f"actor_resources: resource name {name!r} is empty or padded")
+        if name in RAY_OWN_RESOURCES:
+            raise ConfigError(
+                f"actor_resources: {name} is one of Ray's own resources, not a custom one "
+                "(CPUs per actor: --actor-num-cpus)"
+            )
+        if isinstance(amount, bool) or not isinstance(amount, int | float):
+            raise ConfigError(f"actor_resources: {name} must be a number, got {amount!r}")
+        if not (math.isfinite(amount) and amount >= MIN_RESOURCE_AMOUNT):
+            raise ConfigError(
+                f"actor_resources: {name} must be >= {MIN_RESOURCE_AMOUNT} (Ray's precision), "
+                f"got {amount!r}"
+            )
+        out[name] = amount
+    return out
 
 
 def resolve_args(args: argparse.Namespace, environ: Mapping[str, str] | None = None) -> None:
