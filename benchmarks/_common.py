@@ -15,13 +15,16 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
+import contextlib  # noqa: E402
 import itertools  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import platform  # noqa: E402
+import shutil  # noqa: E402
 import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable, Iterator, Sequence  # noqa: E402
@@ -373,6 +376,19 @@ def bench_env() -> dict[str, str]:
     env["PYTHONUNBUFFERED"] = "1"
     env.setdefault("RAY_DEDUP_LOGS", "0")
     return env
+
+
+@contextlib.contextmanager
+def work_dir(path: str | None, prefix: str) -> Iterator[Path]:
+    """Where a benchmark's runs write: ``path`` (created, kept) or, without it, a fresh temporary
+    directory named ``prefix...`` that is removed afterwards."""
+    work = Path(path) if path else Path(tempfile.mkdtemp(prefix=prefix))
+    work.mkdir(parents=True, exist_ok=True)
+    try:
+        yield work
+    finally:
+        if not path:
+            shutil.rmtree(work, ignore_errors=True)
 
 
 def tail(path: Path, n: int = 3000) -> str:

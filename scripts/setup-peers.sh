@@ -1,0 +1,71 @@
+#!/usr/bin/env bash
+# Virtualenvs of the peer systems benchmarks/bench_peers.py compares trulyppo with, one per peer,
+# because their pins conflict with the project's venv (.venv):
+#
+#   sf     Sample Factory 2.1.1 and its sf_examples.mujoco: numpy<2 and gymnasium<1.0, so
+#          gymnasium 0.29 (Hopper-v4; v5 came with gymnasium 1.0)
+#   rllib  ray[rllib] at the project's Ray version (the same Ray as trulyppo's), which pins
+#          gymnasium==1.2.2 (the project has 1.4.0); Hopper-v5
+#
+# Each venv pins torch==2.13.0, installed first (the project's version; an unpinned torch would
+# resolve to PyPI's multi-GB CUDA build). Nothing is installed into .venv, nothing system-wide.
+# Idempotent: an existing venv is reused and pip only installs what is missing.
+#
+#   bash scripts/setup-peers.sh              every peer, into .venv-peers/<name>
+#   bash scripts/setup-peers.sh sf rllib     only these
+#   PEERS_DIR=/elsewhere PYTHON=python3.11 bash scripts/setup-peers.sh
+#
+# CleanRL has no venv here: PyPI's only release (cleanrl 0.4.8, 2021) ships a
+# ppo_continuous_action.py written for gym<=0.22 (gym.wrappers.Monitor, pybullet_envs,
+# mujoco-py MuJoCo envs, which need MuJoCo 2.1 binaries from outside the registries); the
+# current script lives only in CleanRL's git repository. bench_peers.py says so in its table.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+PY=${PYTHON:-python3}
+PEERS_DIR=${PEERS_DIR:-.venv-peers}
+TORCH=torch==2.13.0
+RAY_VERSION=$(sed -n 's/.*"ray\[default\]==\([0-9.]*\)".*/\1/p' pyproject.toml | head -1)
+# the project's MuJoCo too, so every system steps the same simulator build
+MUJOCO_VERSION=$(sed -n 's/.*"mujoco==\([0-9.]*\)".*/\1/p' pyproject.toml | head -1)
+[ -n "$RAY_VERSION" ] || { echo "error: no ray[default]==X pin in pyproject.toml" >&2; exit 1; }
+[ -n "$MUJOCO_VERSION" ] || { echo "error: no mujoco==X pin in pyproject.toml" >&2; exit 1; }
+
+# pip arguments of each peer (torch is installed before them)
+peer_packages() {
+    case $1 in
+        sf) echo "sample-factory==2.1.1 gymnasium[mujoco]>=0.29,<1.0 mujoco==$MUJOCO_VERSION numpy<2" ;;
+        rllib) echo "ray[rllib]==$RAY_VERSION gymnasium[mujoco] mujoco==$MUJOCO_VERSION" ;;
+        *) echo "error: unknown peer '$1' (sf, rllib)" >&2; return 1 ;;
+    esac
+}
+
+# a module each venv must import afterwards (the check that the install works)
+peer_check() {
+    case $1 in
+        sf) echo "import sample_factory, sf_examples.mujoco.train_mujoco, gymnasium as g, mujoco; assert mujoco.__version__ == '$MUJOCO_VERSION'; g.make('Hopper-v4')" ;;
+        rllib) echo "import ray, ray.rllib, gymnasium as g; assert ray.__version__ == '$RAY_VERSION'; import mujoco; assert mujoco.__version__ == '$MUJOCO_VERSION'; g.make('Hopper-v5')" ;;
+    esac
+}
+
+setup_peer() {
+    local name=$1 venv="$PEERS_DIR/$1" pkgs
+    pkgs=$(peer_packages "$name")
+    if [ ! -x "$venv/bin/python" ]; then
+        echo "creating $venv"
+        mkdir -p "$PEERS_DIR"
+        "$PY" -m venv "$venv"
+    fi
+    echo "$name: $TORCH, then $pkgs"
+    "$venv/bin/pip" install --quiet --disable-pip-version-check "$TORCH"
+    # shellcheck disable=SC2086  # word splitting of the package list is intended
+    "$venv/bin/pip" install --quiet --disable-pip-version-check "$TORCH" $pkgs
+    "$venv/bin/python" -c "$(peer_check "$name")"
+    echo "$name: ok ($venv/bin/python)"
+}
+
+peers=("$@")
+[ ${#peers[@]} -gt 0 ] || peers=(sf rllib)
+for p in "${peers[@]}"; do
+    setup_peer "$p"
+done
