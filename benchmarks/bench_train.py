@@ -51,13 +51,30 @@ N_ENVS = 2
 # --------------------------------------------------------------------------------------------
 # Stable-Baselines3 worker (runs in its own subprocess)
 # --------------------------------------------------------------------------------------------
-def sb3_worker(steps: int, seed: int, out: str) -> None:
+def sb3_worker(
+    steps: int,
+    seed: int,
+    out: str,
+    *,
+    env_id: str = "Hopper-v5",
+    n_envs: int = N_ENVS,
+    n_steps: int = N_STEPS,
+    batch_size: int = 64,
+    log_std_init: float = 0.0,
+    vec_env: str = "dummy",
+) -> None:
+    """SB3 PPO with the paper's settings, its iteration marks written to ``out`` as JSON.
+
+    The defaults are bench_train's Hopper-v5 setting; the keywords set other layouts (e.g.
+    bench_humanoid's 64 envs x 1024 steps, minibatches of 1024, log-std -1.34). ``vec_env``:
+    ``dummy`` (all envs stepped in this process, SB3's usual way on one machine) or
+    ``subproc`` (``SubprocVecEnv``: one process per env)."""
     t_import = time.time()
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
     from torch import nn
 
     torch.set_num_threads(1)
@@ -84,15 +101,20 @@ def sb3_worker(steps: int, seed: int, out: str) -> None:
         def _on_training_end(self) -> None:
             self.end = time.time()
 
-    venv = make_vec_env("Hopper-v5", n_envs=N_ENVS, seed=seed, vec_env_cls=DummyVecEnv)
+    if vec_env not in ("dummy", "subproc"):
+        raise ValueError(f"vec_env: dummy or subproc, not {vec_env!r}")
+    vec_cls: type[DummyVecEnv] | type[SubprocVecEnv] = (
+        DummyVecEnv if vec_env == "dummy" else SubprocVecEnv
+    )
+    venv = make_vec_env(env_id, n_envs=n_envs, seed=seed, vec_env_cls=vec_cls)
     venv = VecNormalize(
         venv, norm_obs=True, norm_reward=True, clip_obs=10.0, clip_reward=10.0, gamma=0.99
     )
     model = PPO(
         "MlpPolicy",
         venv,
-        n_steps=N_STEPS,
-        batch_size=64,
+        n_steps=n_steps,
+        batch_size=batch_size,
         n_epochs=10,
         learning_rate=3e-4,
         gamma=0.99,
@@ -106,7 +128,7 @@ def sb3_worker(steps: int, seed: int, out: str) -> None:
             "net_arch": {"pi": [64, 64], "vf": [64, 64]},
             "activation_fn": nn.Tanh,
             "ortho_init": True,
-            "log_std_init": 0.0,
+            "log_std_init": log_std_init,
         },
         device="cpu",
         seed=seed,
@@ -124,7 +146,7 @@ def sb3_worker(steps: int, seed: int, out: str) -> None:
         "t_setup": t_setup,
         "t_learn": t_learn,
         "iteration_end": ends,
-        "steps_per_iteration": N_STEPS * N_ENVS,
+        "steps_per_iteration": n_steps * n_envs,
         "collect_s": collect_s,
         "update_s": train_s,
         "num_timesteps": int(model.num_timesteps),
