@@ -25,15 +25,20 @@ Systems (``--systems``, comma-separated keys; default: all):
   2.61's default), bench_train.py's worker run with the RLlib venv's python: 2 env runners x 1
   env x 1024, train batch 2048, minibatch 64, 10 epochs, MeanStdFilter; its own private local
   Ray (RAY_ADDRESS=local, RAY_TMPDIR in a fresh directory, token auth);
-- ``cleanrl``: not run (see CLEANRL_NOT_RUN): a row says why.
+- ``cleanrl``: CleanRL's ``ppo_continuous_action.py`` as the cleanrl 1.2.0 wheel ships it (no
+  repository), with its own defaults, which are the paper's config on 1 env: 1 env x 2048 steps,
+  10 epochs x 32 minibatches of 64, lr 3e-4 (annealed), clipped value loss, obs + reward
+  normalisation; Hopper-v4 (gymnasium 0.29, which its vector-env API needs), CPU.
 
-Sample Factory and RLlib run in their own virtualenvs (``scripts/setup-peers.sh``, default
-``.venv-peers/<name>``; ``--sf-python``, ``--rllib-python``), since their pins conflict with the
-project's (SF: numpy<2, gymnasium<1.0; RLlib: gymnasium==1.2.2). A peer whose python is missing
-gets a row "not installed: run scripts/setup-peers.sh".
+Sample Factory, RLlib and CleanRL run in their own virtualenvs (``scripts/setup-peers.sh``,
+default ``.venv-peers/<name>``; ``--sf-python``, ``--rllib-python``, ``--cleanrl-python``), since
+their pins conflict with the project's (SF: numpy<2, gymnasium<1.0; RLlib: gymnasium==1.2.2;
+CleanRL: gymnasium<1.0). A peer whose python is missing gets a row "not installed: run
+scripts/setup-peers.sh".
 
 Steady state: trulyppo from updates.jsonl after ``--warmup`` updates; SB3 and RLlib from their
-iteration clocks after ``--warmup`` iterations (bench_train.run_baseline); Sample Factory from its
+iteration clocks after ``--warmup`` iterations (bench_train.run_baseline); CleanRL from the time
+each ``SPS:`` line (printed after every update) reaches the worker; Sample Factory from its
 own report, the ``Fps is ... Total num frames: N`` line its runner logs every 5 s: the frames
 between the first report at or past ``--warmup`` iterations' frames (never the first report) and
 the last report, over the time between them (the log's millisecond timestamps). SF counts frames
@@ -49,6 +54,7 @@ import _common as C  # first: pins BLAS threads  # isort: skip
 
 import argparse
 import contextlib
+import json
 import math
 import os
 import re
@@ -66,13 +72,6 @@ import bench_train as BT
 PEERS_DIR = C.ROOT / ".venv-peers"
 SETUP = "scripts/setup-peers.sh"
 NOT_INSTALLED = f"not installed: run {SETUP}"
-CLEANRL_NOT_RUN = (
-    "not run: PyPI's only cleanrl (0.4.8, 2021) ships a ppo_continuous_action.py for gym<=0.22 "
-    "(gym.wrappers.Monitor, removed in gym 0.23; pybullet_envs; MuJoCo only as Hopper-v2/v3 "
-    "through mujoco-py, which needs the MuJoCo 2.1 binaries from outside the registries); the "
-    "current script (gymnasium, Hopper-v4) exists only in CleanRL's git repository"
-)
-
 #: Sample Factory's MuJoCo defaults that matter here (sf_examples/mujoco/mujoco_params.py)
 SF_BATCH = 4096  # num_batches_per_epoch 4 x batch_size 1024
 SF_PAPER = [
@@ -115,6 +114,7 @@ SF_REPORT = re.compile(
     r"Total num frames: (\d+)\..*?Samples: (\d+)"
 )
 SF_RETURN = re.compile(r"Avg episode reward: \[\(0, '([-0-9.e+]+)'\)\]")
+CLEANRL_RETURN = re.compile(r"episodic_return=\[?([-0-9.e+]+)")
 ANSI = re.compile(r"\x1b\[[0-9;]*m")
 
 
@@ -168,9 +168,9 @@ SYSTEMS = [
     ),
     System(
         "cleanrl",
-        "CleanRL ppo_continuous_action",
-        "-",
-        "its defaults (1 env x 2048, 10x32)",
+        "CleanRL PPO",
+        "Hopper-v4",
+        "paper (its defaults): 1 env x 2048, 10x32",
         "cleanrl",
     ),
 ]
@@ -190,19 +190,43 @@ def sf_reports(log_text: str) -> list[tuple[float, int, int]]:
     return out
 
 
-def sf_steady(
-    reports: list[tuple[float, int, int]], warmup_frames: int
-) -> tuple[float, float, int, int]:
-    """(steps/s, seconds, index of the first steady report, frames in the window) from the
-    reports: the window opens at the first report (never the very first, whose rate SF itself
-    prints as nan) with at least ``warmup_frames`` frames and closes at the last one."""
-    k = next((i for i, r in enumerate(reports) if i >= 1 and r[1] >= warmup_frames), None)
-    if k is None or k >= len(reports) - 1:
-        return math.nan, math.nan, -1, 0
-    times = [r[0] for r in reports]
-    frames = [r[1] for r in reports]
-    sps, dt, _ = C.steady_state(times, frames, k + 1)
-    return sps, dt, k, frames[-1] - frames[k]
+def sf_window_start(reports: list[tuple[float, int, int]], warmup_frames: int) -> int:
+    """Index of the report that opens SF's steady window: the first one (never the very first,
+    whose rate SF itself prints as nan) with at least ``warmup_frames`` frames; -1: none."""
+    return next((i for i, r in enumerate(reports) if i >= 1 and r[1] >= warmup_frames), -1)
+
+
+def marks_result(
+    rc: int,
+    t_launch: float,
+    wall: float,
+    sampler: C.ProcSampler | None,
+    log_path: Path,
+    times: list[float],
+    cum: list[int],
+    k: int,
+) -> dict[str, Any]:
+    """A peer run's figures from (unix time, cumulative env steps) marks that its own output
+    gives; the steady window runs from mark ``k`` to the last mark."""
+    ok = rc == 0 and 0 <= k < len(times) - 1
+    res = C.process_result(ok, rc, wall, sampler, log_path)
+    if not ok:
+        return res
+    sps, dt, n = C.steady_state(times, cum, k + 1)
+    cpu = sampler.cpu_between(times[k], times[-1]) if sampler else math.nan
+    res.update(
+        {
+            "steady_sps": sps,
+            "steady_seconds": dt,
+            "steady_updates": n,
+            "steady_cpu_ms_per_2048": 1e3 * cpu / (cum[-1] - cum[k]) * C.PAPER_BATCH,
+            "steady_cpu_cores": cpu / dt if dt else math.nan,
+            "startup_s": times[k] - t_launch,
+            "total_sps_incl_startup": cum[-1] / wall,
+            "env_steps": cum[-1],
+        }
+    )
+    return res
 
 
 def run_sf(
@@ -231,31 +255,82 @@ def run_sf(
     ]
     log_path = work / f"{name}.log"
     rc, t_launch, wall, sampler = C.run_logged(cmd, log_path, timeout, C.bench_env())
-    text = C.tail(log_path, 10**8)
+    text = ANSI.sub("", C.tail(log_path, 10**8))
     reports = sf_reports(text)
-    sps, dt, k, frames = sf_steady(reports, warmup_frames)
-    res = C.process_result(rc == 0 and math.isfinite(sps), rc, wall, sampler, log_path)
-    res["reports"] = len(reports)
-    res["invalid_batches"] = text.count("entire batch of invalid data")
-    if not res["ok"]:
-        return res
-    t_w, t_end = reports[k][0], reports[-1][0]
-    cpu = sampler.cpu_between(t_w, t_end) if sampler else math.nan
-    returns = SF_RETURN.findall(ANSI.sub("", text))
+    k = sf_window_start(reports, warmup_frames)
+    times, frames = [r[0] for r in reports], [r[1] for r in reports]
+    res = marks_result(rc, t_launch, wall, sampler, log_path, times, frames, k)
+    returns = SF_RETURN.findall(text)
     res.update(
-        {
-            "steady_sps": sps,
-            "steady_seconds": dt,
-            "steady_cpu_ms_per_2048": 1e3 * cpu / frames * C.PAPER_BATCH if frames else math.nan,
-            "steady_cpu_cores": cpu / dt if dt else math.nan,
-            "startup_s": t_w - t_launch,
-            "total_sps_incl_startup": reports[-1][1] / wall,
-            "env_steps": reports[-1][1],
-            "learner_samples": reports[-1][2],
-            "return_last": float(returns[-1]) if returns else math.nan,
-        }
+        reports=len(reports),
+        invalid_batches=text.count("entire batch of invalid data"),
+        learner_samples=reports[-1][2] if reports else 0,
+        return_last=float(returns[-1]) if returns else math.nan,
     )
     return res
+
+
+# --------------------------------------------------------------------------------------------
+# CleanRL: its ppo_continuous_action.py from the cleanrl wheel, iteration ends from its output
+# --------------------------------------------------------------------------------------------
+def cleanrl_worker(steps: int, seed: int, out: str) -> None:
+    """Runs in the CleanRL venv: CleanRL's ``ppo_continuous_action`` with its own defaults (1 env
+    x 2048 steps, 10 epochs x 32 minibatches of 64, lr 3e-4 annealed, clipped value loss,
+    observation and reward normalisation, clip 10) on Hopper-v4, CPU, and the time of every
+    iteration end: the ``SPS:`` line the script prints after each update."""
+    import subprocess
+
+    cmd = [
+        sys.executable,
+        "-u",
+        "-m",
+        "cleanrl.ppo_continuous_action",
+        "--env-id",
+        "Hopper-v4",
+        "--total-timesteps",
+        str(steps),
+        "--seed",
+        str(seed),
+        "--cuda",
+        "False",
+    ]
+    ends: list[float] = []
+    with subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=Path(out).parent
+    ) as proc:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            if line.startswith("SPS:"):
+                ends.append(time.time())
+            sys.stdout.write(line)
+    Path(out).write_text(json.dumps({"returncode": proc.returncode, "iteration_end": ends}))
+    if proc.returncode:
+        sys.exit(proc.returncode)
+
+
+def run_cleanrl(
+    work: Path, name: str, python: str, steps: int, seed: int, warmup: int, timeout: float
+) -> dict[str, Any]:
+    out = work / f"{name}.json"
+    cmd = [python, str(Path(__file__).resolve()), "--_cleanrl-worker", str(out)]
+    cmd += ["--steps", str(steps), "--seed", str(seed)]
+    env = C.bench_env()
+    env["PYTHONPATH"] = project_path()
+    log_path = work / f"{name}.log"
+    rc, t_launch, wall, sampler = C.run_logged(cmd, log_path, timeout, env, cwd=work)
+    ends = json.loads(out.read_text())["iteration_end"] if out.exists() else []
+    cum = [(i + 1) * C.PAPER_BATCH for i in range(len(ends))]  # CleanRL's 1 env x 2048 steps
+    res = marks_result(rc, t_launch, wall, sampler, log_path, ends, cum, max(1, warmup) - 1)
+    returns = CLEANRL_RETURN.findall(C.tail(log_path, 10**8))
+    res["return_last"] = float(returns[-1]) if returns else math.nan
+    return res
+
+
+def project_path() -> str:
+    """PYTHONPATH for a benchmark module run by a peer venv's python: ``_common`` imports
+    ``trulyppo.ports`` and ``trulyppo_learner.jsonl`` (standard library only)."""
+    path = [C.ROOT / "src", C.ROOT / "services" / "learner", C.BENCH_DIR]
+    return os.pathsep.join(str(p) for p in path)
 
 
 # --------------------------------------------------------------------------------------------
@@ -286,9 +361,8 @@ def run_rllib(
     authentication stays on. The project's sources are on PYTHONPATH for ``_common``'s imports
     (standard library only)."""
     ray_tmp = tempfile.mkdtemp(prefix="peers-ray-", dir="/tmp")  # short: unix socket paths
-    path = [str(C.ROOT / "src"), str(C.ROOT / "services" / "learner"), str(C.BENCH_DIR)]
     env = {
-        "PYTHONPATH": os.pathsep.join(path),
+        "PYTHONPATH": project_path(),
         "RAY_ADDRESS": "local",
         "RAY_TMPDIR": ray_tmp,
         "RAY_AUTH_MODE": "token",
@@ -342,6 +416,8 @@ def run_system(key: str, r: int, args: argparse.Namespace, work: Path) -> dict[s
         return BT.run_baseline("sb3", work, name, steps, r, args.warmup, args.timeout)
     if key == "rllib":
         return run_rllib(work, name, py, steps, r, args.warmup, args.timeout)
+    if key == "cleanrl":
+        return run_cleanrl(work, name, py, steps, r, args.warmup, args.timeout)
     if key == "sf":
         return run_sf(work, name, py, steps, r, args.warmup * SF_BATCH, args.timeout, [])
     if key == "sf-paper":
@@ -354,9 +430,7 @@ def benchmark(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     cases = []
     for key in args.systems:
         sysm = BY_KEY[key]
-        if key == "cleanrl":
-            skipped[key] = CLEANRL_NOT_RUN
-        elif peer_python(args, sysm.peer) is None:
+        if peer_python(args, sysm.peer) is None:
             skipped[key] = f"{NOT_INSTALLED} ({getattr(args, f'{sysm.peer}_python')} missing)"
         else:
             cases.append(key)
@@ -501,8 +575,9 @@ def print_report(s: dict[str, Any]) -> None:
             notes.append(f"{key}: 'entire batch of invalid data' {row['invalid_batches']} times")
     print(C.table(head, body))
     print(
-        "\nsteady sps: trulyppo from updates.jsonl, SB3/RLlib from their iteration clocks, SF "
-        "from its runner's 5-s 'Total num frames' reports; CPU = all processes of the run "
+        "\nsteady sps: trulyppo from updates.jsonl, SB3/RLlib from their iteration clocks, "
+        "CleanRL from its per-update 'SPS:' lines, SF from its runner's 5-s 'Total num frames' "
+        "reports; CPU = all processes of the run "
         "(learner, workers, Ray daemons) in the steady window; others' cores = what other "
         "users kept busy during the run. paper* = SF's rollout is 64, not 1024 (SF cannot "
         "build minibatches of 64 from rollouts of 1024)."
@@ -530,7 +605,7 @@ def main(argv: list[str] | None = None) -> int:
         help="comma-separated: " + ", ".join(s.key for s in SYSTEMS),
     )
     p.add_argument("--surrogate", default="truly-ppo", help="trulyppo surrogate")
-    for peer in ("sf", "rllib"):
+    for peer in ("sf", "rllib", "cleanrl"):
         p.add_argument(
             f"--{peer}-python",
             default=str(PEERS_DIR / peer / "bin" / "python"),
@@ -540,7 +615,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=900.0, help="seconds per run")
     p.add_argument("--json", metavar="FILE", default=None, help="also write results as JSON")
     p.add_argument("--work-dir", default=None, help="keep run dirs and logs here")
+    p.add_argument("--_cleanrl-worker", dest="cleanrl_worker", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--seed", type=int, default=0, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    if args.cleanrl_worker:
+        cleanrl_worker(args.steps, args.seed, args.cleanrl_worker)
+        return 0
     args.systems = [k for k in args.systems.split(",") if k]
     unknown = [k for k in args.systems if k not in BY_KEY]
     if unknown:
