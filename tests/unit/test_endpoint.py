@@ -285,3 +285,26 @@ def test_actor_settings_per_slot(tmp_path: Any) -> None:
     learner = E.learner_zenoh(RuntimeOptions(zenoh_connect=("tcp/10.0.0.1:7447",)))
     assert learner.mode == "client"
     assert learner.listen == ()
+
+
+def test_the_default_message_limit_grows_to_fit_the_runs_own_chunks() -> None:
+    """The paper's Humanoid preset (2 actors x 32 envs x 1024 steps of 376-dim observations) has
+    ~101 MiB chunks: with the default 16 MiB limit the run used to refuse to start. The default
+    now grows to fit (x FIT_MARGIN); an explicit limit is kept and refused as before; a Hopper
+    run keeps the default."""
+    mib = 1 << 20
+    humanoid = build_config({"env_id": "Humanoid-v5"})
+    assert (humanoid.envs_per_actor, humanoid.steps_per_env) == (32, 1024)
+    need = E.chunk_spec(humanoid, "h", 16 * mib).typical_size(1024, 32)
+    assert 95 * mib < need < 110 * mib
+    fitted = E.fit_message_limit(humanoid, RuntimeOptions())
+    assert need * E.FIT_MARGIN <= fitted.max_message_bytes < need * E.FIT_MARGIN + mib
+    assert fitted.max_message_bytes % mib == 0
+    E.check_chunk_fits(humanoid, E.chunk_spec(humanoid, "h", fitted.max_message_bytes))
+    explicit = RuntimeOptions(max_message_bytes=32 * mib)
+    assert E.fit_message_limit(humanoid, explicit) is explicit
+    with pytest.raises(ConfigError, match="--max-message-mb"):
+        E.check_chunk_fits(humanoid, E.chunk_spec(humanoid, "h", explicit.max_message_bytes))
+    hopper = build_config({"env_id": "Hopper-v5"})
+    default = RuntimeOptions()
+    assert E.fit_message_limit(hopper, default) is default

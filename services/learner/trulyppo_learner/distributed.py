@@ -76,6 +76,7 @@ from trulyppo_learner.endpoint import (
     LearnerEndpoint,
     TransportHealth,
     actor_zenoh,
+    fit_message_limit,
     learner_zenoh,
 )
 from trulyppo_learner.metrics import LearnerMetrics
@@ -244,6 +245,7 @@ class DistributedRuntime:
         self.cfg = cfg
         self.run_id = run_id
         self.actor_cls = actor_cls
+        opts = fit_message_limit(cfg, opts)
         self.opts = opts
         self.run_key = runkey.new_key() if opts.run_key is None else check_run_key(opts.run_key)
         #: each Ray actor slot's own signing key (issued through Ray, never sent on the bus):

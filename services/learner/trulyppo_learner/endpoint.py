@@ -12,6 +12,7 @@ actor's must fit the admission limits. A rejected message is counted by reason a
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import re
 import time
@@ -143,6 +144,37 @@ def chunk_spec(cfg: TrainConfig, run_id: str, max_bytes: int) -> wire.ChunkSpec:
         obs_shape=spec.obs_shape,
         game_episodes=spec.is_cnn,
     )
+
+
+#: the default limit grows to this multiple of the run's own typical chunk when they do not fit
+#: (room for truncations' final observations and episode records)
+FIT_MARGIN = 1.25
+
+
+def fit_message_limit(cfg: TrainConfig, opts: RuntimeOptions) -> RuntimeOptions:
+    """The options with the message limit raised to fit the run's own chunks when the limit is
+    the default one and they would not fit (the paper's Humanoid preset: 32 envs x 1024 steps
+    of 376-dim observations are ~101 MiB per actor; 8 Atari envs x 128 steps ~29 MB). An
+    explicitly chosen limit is kept (and :func:`check_chunk_fits` refuses a layout over it)."""
+    if opts.max_message_bytes != transport.DEFAULT_MAX_MESSAGE_BYTES:
+        return opts
+    need = chunk_spec(cfg, "size", opts.max_message_bytes).typical_size(
+        cfg.steps_per_env, cfg.envs_per_actor
+    )
+    if need <= opts.max_message_bytes:
+        return opts
+    mib = 1 << 20
+    limit = -(-int(need * FIT_MARGIN) // mib) * mib
+    log.info(
+        "one actor's chunk (%d envs x %d steps) is ~%.1f MiB: the message limit grows from the "
+        "default %d MiB to %d MiB for this run (--max-message-mb sets it explicitly)",
+        cfg.envs_per_actor,
+        cfg.steps_per_env,
+        need / mib,
+        opts.max_message_bytes // mib,
+        limit // mib,
+    )
+    return dataclasses.replace(opts, max_message_bytes=limit)
 
 
 def check_chunk_fits(cfg: TrainConfig, spec: wire.ChunkSpec) -> None:
