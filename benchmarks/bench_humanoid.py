@@ -12,9 +12,10 @@ steps, batch 1024, 10 epochs, clip 0.2, ``clip_range_vf`` 0.2, ``VecNormalize`` 
 machine); ``--systems sb3-subproc`` adds ``SubprocVecEnv`` (SB3 has no envs-per-worker
 setting: one process per env, 64 processes on the 2 cores).
 
-Finding built in: with the default ``--max-message-mb 16`` the preset does not start (one
-actor's chunk of 32 envs x 1024 steps of 376 float64 observations is ~101 MiB); the runs pass
-``--max-message-mb`` (default here 128) and the report prints the learner's refusal.
+The message limit: one actor's chunk of 32 envs x 1024 steps of 376 float64 observations is
+~101 MiB. Under a 16 MiB limit (the default before commit 5a18cfc, or set explicitly) the
+learner refuses to start; since 5a18cfc its default grows to fit the run (127 MiB). The report
+prints the refusal and the limit the runs use (``--max-message-mb N`` passes one, 0 = default).
 
 Per system, each a fresh subprocess, alternated (the order rotates every repeat), medians
 over ``--repeats``; the first ``--warmup`` updates are start-up:
@@ -79,6 +80,7 @@ PAPER_STEPS = 20_000_000
 CORES_16 = 16
 ENVS_PER_ACTOR_16 = 4  # 16 actors x 4 envs = the preset's 64 envs
 DEFAULT_MESSAGE_MB = 16
+MIB = 2**20
 SYSTEMS = ("sync", "async", "sb3", "sb3-subproc", "ceiling", "chunk")
 LABELS = {
     "sync": "trulyppo sync",
@@ -99,24 +101,37 @@ def preset(surrogate: str) -> Any:
 
 
 def message_check(cfg: Any, mb: int) -> dict[str, Any]:
-    """The learner's start-up check of one actor's chunk against the message limit, with the
-    default limit and with ``mb`` MiB (its refusal text, verbatim)."""
+    """One actor's chunk against the learner's message limit: its size, the learner's start-up
+    check at an explicit 16 MiB (the refusal, verbatim), the limit the learner takes by default
+    (trees since 5a18cfc raise their default to fit the run's chunk: ``fit_message_limit``) and
+    the limit of these runs (``mb`` MiB, 0: the default)."""
     from trulyppo.config import ConfigError
-    from trulyppo_learner.endpoint import check_chunk_fits, chunk_spec
+    from trulyppo_learner import endpoint
+    from trulyppo_learner.runtime_options import RuntimeOptions
 
-    out: dict[str, Any] = {}
-    for limit in (DEFAULT_MESSAGE_MB, mb):
-        spec = chunk_spec(cfg, "bench", limit * 2**20)
+    def verdict(limit_mib: float) -> str:
         try:
-            check_chunk_fits(cfg, spec)
-            verdict = "fits"
+            endpoint.check_chunk_fits(cfg, endpoint.chunk_spec(cfg, "bench", int(limit_mib * MIB)))
         except ConfigError as e:
-            verdict = str(e)
-        out[str(limit)] = verdict
-    spec = chunk_spec(cfg, "bench", mb * 2**20)
-    out["chunk_mib"] = spec.typical_size(cfg.steps_per_env, cfg.envs_per_actor) / 2**20
-    out["chunk_mib_16_cores"] = spec.typical_size(cfg.steps_per_env, ENVS_PER_ACTOR_16) / 2**20
-    return out
+            return str(e)
+        return "fits"
+
+    spec = endpoint.chunk_spec(cfg, "bench", DEFAULT_MESSAGE_MB * MIB)
+    fit = getattr(endpoint, "fit_message_limit", None)
+    default_mib = (
+        fit(cfg, RuntimeOptions()).max_message_bytes / MIB if fit else float(DEFAULT_MESSAGE_MB)
+    )
+    used = float(mb) if mb else default_mib
+    return {
+        "chunk_mib": spec.typical_size(cfg.steps_per_env, cfg.envs_per_actor) / MIB,
+        "chunk_mib_16_cores": spec.typical_size(cfg.steps_per_env, ENVS_PER_ACTOR_16) / MIB,
+        "explicit_16_mib": verdict(DEFAULT_MESSAGE_MB),
+        "default_mib": default_mib,
+        "default_adapts": fit is not None,
+        "used_mib": used,
+        "used_flag": bool(mb),
+        "used": verdict(used),
+    }
 
 
 # --------------------------------------------------------------------------------------------
@@ -269,8 +284,7 @@ def run_trulyppo(mode: str, r: int, args: argparse.Namespace, work: Path) -> dic
                 str(cfg.epochs),
                 "--minibatches",
                 str(cfg.minibatches),
-                "--max-message-mb",
-                str(args.max_message_mb),
+                *(("--max-message-mb", str(args.max_message_mb)) if args.max_message_mb else ()),
             ),
         )
     finally:
@@ -587,10 +601,17 @@ def print_report(s: dict[str, Any]) -> None:
     )
     print(f"({time.strftime('%Y-%m-%d %H:%M')}, nproc {C.CORES}, commit {C.git_commit()})")
     print(
-        f"\nFINDING: one actor's chunk is ~{lim['chunk_mib']:.1f} MiB; with the default "
-        f"--max-message-mb {DEFAULT_MESSAGE_MB} the learner refuses to start:\n  "
-        f"{lim[str(DEFAULT_MESSAGE_MB)]}\n  these runs pass --max-message-mb "
-        f"{cfg['max_message_mb']} ({lim[str(cfg['max_message_mb'])]})\n"
+        f"\nmessage limit: one actor's chunk is ~{lim['chunk_mib']:.1f} MiB; at "
+        f"{DEFAULT_MESSAGE_MB} MiB (the default before 5a18cfc, or set explicitly) the learner "
+        f"refuses to start:\n  {lim['explicit_16_mib']}\n  this tree's default: "
+        + (
+            f"raised to {lim['default_mib']:.0f} MiB for this run (fit_message_limit)"
+            if lim["default_adapts"]
+            else f"{lim['default_mib']:.0f} MiB"
+        )
+        + f"; these runs: {lim['used_mib']:.0f} MiB "
+        + ("(--max-message-mb)" if lim["used_flag"] else "(the default)")
+        + f": {lim['used']}\n"
     )
     rows = s["rows"].values()
     print(
@@ -741,7 +762,12 @@ def main(argv: list[str] | None = None) -> int:
         help=f"comma-separated, of {','.join(SYSTEMS)}",
     )
     p.add_argument("--surrogate", default="truly-ppo", help="trulyppo surrogate")
-    p.add_argument("--max-message-mb", type=int, default=128, help="passed to trulyppo train")
+    p.add_argument(
+        "--max-message-mb",
+        type=int,
+        default=0,
+        help="passed to trulyppo train (0: not passed, the learner's default)",
+    )
     p.add_argument(
         "--steps-per-env",
         type=int,
