@@ -176,6 +176,8 @@ def rllib_worker(steps: int, seed: int, out: str) -> None:
 
     t_setup = time.time()
     ray.init(
+        address="local",  # its own runtime: never a cluster another user's `ray start` runs
+        _temp_dir=tempfile.mkdtemp(prefix="rllib-bench-", dir=os.environ.get("RAY_TMPDIR")),
         num_cpus=C.CORES,
         include_dashboard=False,
         logging_level="WARNING",
@@ -682,6 +684,9 @@ def profile(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     name = f"profile-{mode}"
     run_dir = work / name
     steps = args.profile_steps
+    # the parts of the ceiling, measured alone just before the run (after it, Ray's teardown
+    # would share the cores with the probes)
+    ceiling = C.measure_ceiling()
     cmd = C.trulyppo_train_cmd(run_dir, name, steps, mode, surrogate=args.surrogate)
     logf = open(work / f"{name}.log", "w")  # noqa: SIM115
     proc = subprocess.Popen(
@@ -705,6 +710,8 @@ def profile(args: argparse.Namespace, work: Path) -> dict[str, Any]:
         cpu0 = {p: C.cpu_seconds(p) for p in tree}
         mach0 = C.machine_cpu_seconds()
         t0 = time.time()
+        # py-spy's own CPU (it samples 100x a second): the spies are this process's children
+        spy0 = _children_cpu()
         spies = []
         for role, pid in [("learner", proc.pid)] + [
             (f"actor-{i}", p) for i, p in enumerate(actors)
@@ -739,6 +746,7 @@ def profile(args: argparse.Namespace, work: Path) -> dict[str, Any]:
             )
         for _, _, sp in spies:
             sp.wait(timeout=args.profile_seconds + 60)
+        spy_cpu = _children_cpu() - spy0
         t1 = time.time()
         cpu1 = {p: C.cpu_seconds(p) for p in tree}
         if proc.poll() is not None:
@@ -796,12 +804,48 @@ def profile(args: argparse.Namespace, work: Path) -> dict[str, Any]:
             role = C.role_of(cmds.get(p, ""), proc.pid, p)
             cpu[role] = cpu.get(role, 0.0) + (b - a) / n_upd
     busy = (mach1[0] - mach0[0]) / n_upd
+    cpu["py-spy (the profiler itself)"] = spy_cpu / n_upd
     cpu["rest of the machine (other users)"] = busy - sum(cpu.values())
     cpu["idle (of the machine's cores)"] = C.CORES * cycle - busy
     res["cpu_per_update"] = cpu
     res["files"] = [str(f) for _, f, _ in spies]
+    res["ceiling"] = ceiling.as_dict()
+    res["ledger"] = loss_ledger(res)
     print_profile(res)
     return res
+
+
+def _children_cpu() -> float:
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
+def loss_ledger(res: dict[str, Any]) -> list[tuple[str, float]]:
+    """Where the share of the ceiling goes, as fractions of the machine's capacity per update
+    (cores x cycle core-ms): the ceiling's own work (2048 x (env.step + inference) + update,
+    measured alone before the run) is the share; every other core-ms is a loss, by process.
+    The fractions sum to 1, and share = steady sps / ceiling (docs/performance.md
+    "Definitions")."""
+    c = res["ceiling"]
+    capacity = C.CORES * res["cycle_s"]
+    cpu = res["cpu_per_update"]
+    collect = C.PAPER_BATCH * (c["env_step_us"] + c["inference_us"]) * 1e-6
+    actors = cpu.get("actor", 0.0)
+    learner = cpu.get("learner", 0.0)
+    ray = sum(v for k, v in cpu.items() if k.startswith("ray") or k == "other (ray)")
+    rows = [
+        ("share: env.step + inference (the probes' cost)", collect),
+        ("share: the update (the probe's cost)", c["update_s"]),
+        ("lost: actors beyond env.step + inference", actors - collect),
+        ("lost: learner beyond the update", learner - c["update_s"]),
+        ("lost: Ray daemons", ray),
+        ("lost: py-spy sampling (the measurement)", cpu.get("py-spy (the profiler itself)", 0.0)),
+        ("lost: other users of the machine", cpu.get("rest of the machine (other users)", 0.0)),
+        ("lost: idle cores", cpu.get("idle (of the machine's cores)", 0.0)),
+    ]
+    return [(k, v / capacity) for k, v in rows]
 
 
 def print_profile(res: dict[str, Any]) -> None:
@@ -830,6 +874,16 @@ def print_profile(res: dict[str, Any]) -> None:
         for k, v in sorted(res["cpu_per_update"].items(), key=lambda kv: -kv[1])
     ]
     print(C.table(["process", "cpu ms/update"], rows))
+    c = res["ceiling"]
+    print(
+        f"\nwhere the ceiling's share went (ceiling parts measured alone before the run: env.step "
+        f"{c['env_step_us']:.0f} us, inference {c['inference_us']:.1f} us, update "
+        f"{1e3 * c['update_s']:.0f} ms -> ceiling {c['ceiling_sps']:.0f} env steps/s; this run "
+        f"{res['sps']:.0f} = {100 * res['sps'] / c['ceiling_sps']:.0f} %):"
+    )
+    rows = [[k, f"{100 * v:.1f} %"] for k, v in res["ledger"]]
+    rows.append(["sum", f"{100 * sum(v for _, v in res['ledger']):.1f} %"])
+    print(C.table(["of 2 cores x the update period", "share"], rows))
     print("raw py-spy files: " + ", ".join(res["files"]))
 
 

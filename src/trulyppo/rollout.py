@@ -164,8 +164,10 @@ class Collector:
         """Swap in new weights; called between chunks only."""
         self.policy = inference_policy(self.spec, state, previous=self.policy)
         if obs_norm:
-            mean = np.asarray(obs_norm["mean"], np.float64)
-            var = np.asarray(obs_norm["var"], np.float64)
+            # own aligned copies: the decoded arrays are read-only views into the message,
+            # possibly unaligned, and the step loop reads the mean at every step
+            mean = np.array(obs_norm["mean"], np.float64)
+            var = np.array(obs_norm["var"], np.float64)
             # the same arithmetic as trulyppo.normalize.normalize_obs, with the sqrt hoisted
             self.norm_mean, self.norm_denom = mean, np.sqrt(var + EPS)
         else:  # the learner does not normalise observations
