@@ -576,6 +576,38 @@ def time_env_step(env_id: str = "Hopper-v5", seconds: float = 2.0, seed: int = 0
     return dt / n
 
 
+def _pair_worker(core: int, env_id: str, seconds: float, barrier: Any, out: Any) -> None:
+    os.sched_setaffinity(0, {core})
+    barrier.wait()
+    out.put(time_env_step(env_id, seconds))
+
+
+def time_env_step_pair(env_id: str = "Hopper-v5", seconds: float = 2.0) -> float:
+    """Seconds per ``env.step`` with EVERY core stepping its own env at the same time (one
+    process pinned per core, started together), median over the cores: what each of two actors
+    gets when both run. ``time_env_step`` measures one core while the others idle; on a machine
+    whose cores share a physical core, caches or memory, the two differ."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    n = len(os.sched_getaffinity(0))
+    barrier, out = ctx.Barrier(n), ctx.Queue()
+    procs = [
+        ctx.Process(target=_pair_worker, args=(core, env_id, seconds, barrier, out))
+        for core in sorted(os.sched_getaffinity(0))
+    ]
+    for p in procs:
+        p.start()
+    try:
+        got = [out.get(timeout=120 + 4 * seconds) for _ in procs]
+    finally:
+        for p in procs:
+            p.join(timeout=30)
+            if p.is_alive():
+                p.kill()
+    return median(got)
+
+
 def time_inference(num_envs: int = 1, n: int = 4000, obs_dim: int = 11, act_dim: int = 3) -> float:
     """Seconds per batched policy step (``NumpyPolicy.act_box`` over ``num_envs`` envs, float32,
     the actors' hot path), per call."""
@@ -623,6 +655,8 @@ class Ceiling:
     update_s: float
     cores: int = CORES
     batch: int = PAPER_BATCH
+    #: env.step with every core stepping at once (``time_env_step_pair``; NaN: not measured)
+    env_step_pair_s: float = math.nan
 
     @property
     def work_core_s(self) -> float:
@@ -639,8 +673,16 @@ class Ceiling:
         per_actor = self.batch / self.cores
         return self.batch / (per_actor * (self.env_step_s + self.inference_s) + self.update_s)
 
+    @property
+    def pair_sps(self) -> float:
+        """The ceiling with ``env_step`` as measured with every core busy at once."""
+        work = self.batch * (self.env_step_pair_s + self.inference_s) + self.update_s
+        return self.cores * self.batch / work
+
     def as_dict(self) -> dict[str, float]:
         return {
+            "env_step_pair_us": 1e6 * self.env_step_pair_s,
+            "pair_ceiling_sps": self.pair_sps,
             "env_step_us": 1e6 * self.env_step_s,
             "env_steps_per_s_per_core": 1.0 / self.env_step_s,
             "inference_us": 1e6 * self.inference_s,
@@ -654,7 +696,10 @@ class Ceiling:
 
 def measure_ceiling(update_repeats: int = 3, env_seconds: float = 2.0) -> Ceiling:
     return Ceiling(
-        time_env_step(seconds=env_seconds), time_inference(), time_update(update_repeats)
+        time_env_step(seconds=env_seconds),
+        time_inference(),
+        time_update(update_repeats),
+        env_step_pair_s=time_env_step_pair(seconds=env_seconds),
     )
 
 
@@ -664,6 +709,7 @@ def ceiling_from_samples(samples: Sequence[Ceiling]) -> Ceiling:
         median([c.env_step_s for c in samples]),
         median([c.inference_s for c in samples]),
         median([c.update_s for c in samples]),
+        env_step_pair_s=median([c.env_step_pair_s for c in samples]),
     )
 
 

@@ -355,7 +355,8 @@ def benchmark(args: argparse.Namespace, work: Path) -> dict[str, Any]:
             c = res["ceiling"]
             C.log(
                 f"  env.step {1e6 * c.env_step_s:.0f} us, inference {1e6 * c.inference_s:.1f} "
-                f"us, update {c.update_s:.3f} s -> ceiling {c.sps:.0f} sps"
+                f"us, update {c.update_s:.3f} s -> ceiling {c.sps:.0f} sps (env.step with both "
+                f"cores stepping: {1e6 * c.env_step_pair_s:.0f} us -> {c.pair_sps:.0f})"
             )
         else:
             C.log(
@@ -397,6 +398,7 @@ def summarise(res: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
         row["vs_sb3"] = C.ratio(row["steady_sps"]["median"], sb3)
         row["cpu_vs_sb3"] = C.ratio(sb3_cpu, row["steady_cpu_ms_per_2048"]["median"])
         row["share_of_ceiling"] = C.ratio(row["steady_sps"]["median"], ceil.sps)
+        row["share_of_pair_ceiling"] = C.ratio(row["steady_sps"]["median"], ceil.pair_sps)
     targets = []
     if "sync" in rows:
         v = rows["sync"]["vs_sb3"]
@@ -524,6 +526,16 @@ def print_report(s: dict[str, Any]) -> None:
         f"{c['update_s']:.3f} s\n  -> {c['work_core_s_per_batch']:.3f} core-s per 2048 samples;"
         f" {c['cores']}-core ceiling {c['ceiling_sps']:.0f} env steps/s with perfect overlap "
         f"(sync, update not overlapped: {c['sync_ceiling_sps']:.0f})"
+    )
+    shares = ", ".join(
+        f"{label(k)} {C.fmt(100 * row['share_of_pair_ceiling'], '.0f', '%')}"
+        for k, row in s["rows"].items()
+        if k in ("sync", "async")
+    )
+    print(
+        f"  with both cores stepping at once (one pinned process per core, started together) "
+        f"env.step costs {c['env_step_pair_us']:.0f} us: ceiling {c['pair_ceiling_sps']:.0f} "
+        f"env steps/s ({shares} of it); the share above uses the lone-core probe"
     )
     print(
         "  update s / collect s: trulyppo from updates.jsonl (collect = learner waiting for "
@@ -879,7 +891,9 @@ def print_profile(res: dict[str, Any]) -> None:
         f"\nwhere the ceiling's share went (ceiling parts measured alone before the run: env.step "
         f"{c['env_step_us']:.0f} us, inference {c['inference_us']:.1f} us, update "
         f"{1e3 * c['update_s']:.0f} ms -> ceiling {c['ceiling_sps']:.0f} env steps/s; this run "
-        f"{res['sps']:.0f} = {100 * res['sps'] / c['ceiling_sps']:.0f} %):"
+        f"{res['sps']:.0f} = {100 * res['sps'] / c['ceiling_sps']:.0f} %; env.step with both "
+        f"cores stepping at once {c['env_step_pair_us']:.0f} us -> {c['pair_ceiling_sps']:.0f}, "
+        f"{100 * res['sps'] / c['pair_ceiling_sps']:.0f} % of that):"
     )
     rows = [[k, f"{100 * v:.1f} %"] for k, v in res["ledger"]]
     rows.append(["sum", f"{100 * sum(v for _, v in res['ledger']):.1f} %"])
