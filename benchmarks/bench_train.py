@@ -33,6 +33,7 @@ import _common as C  # first: pins BLAS threads  # isort: skip
 
 import argparse
 import json
+import logging
 import math
 import os
 import shutil
@@ -180,9 +181,13 @@ def rllib_worker(steps: int, seed: int, out: str) -> None:
         _temp_dir=tempfile.mkdtemp(prefix="rllib-bench-", dir=os.environ.get("RAY_TMPDIR")),
         num_cpus=C.CORES,
         include_dashboard=False,
-        logging_level="WARNING",
+        logging_level=logging.WARNING,
         runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}},
     )
+
+    def mean_std_filter(env: Any, spaces: Any = None, device: Any = None) -> Any:
+        return MeanStdFilter()
+
     config = (
         PPOConfig()
         .environment("Hopper-v5")
@@ -191,7 +196,7 @@ def rllib_worker(steps: int, seed: int, out: str) -> None:
             num_env_runners=N_ENVS,
             num_envs_per_env_runner=1,
             rollout_fragment_length=N_STEPS,
-            env_to_module_connector=lambda env, spaces=None, device=None: MeanStdFilter(),
+            env_to_module_connector=mean_std_filter,
         )
         .training(
             train_batch_size_per_learner=N_STEPS * N_ENVS,
