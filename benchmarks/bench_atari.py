@@ -64,9 +64,7 @@ import dataclasses
 import json
 import math
 import os
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -559,16 +557,11 @@ def main(argv: list[str] | None = None) -> int:
         w = args.steps // BATCH - 1
         args.warmup_note = f"--warmup {args.warmup} lowered to {w}: {args.steps} steps"
         args.warmup = w
-    work = Path(args.work_dir) if args.work_dir else Path(tempfile.mkdtemp(prefix="bench_atari-"))
-    work.mkdir(parents=True, exist_ok=True)
-    try:
+    with C.work_dir(args.work_dir, "bench_atari-") as work:
         s = summarise(benchmark(args, work), args)
-        print_report(s)
-        C.write_json(args.json, s)
-        return 0
-    finally:
-        if not args.work_dir:
-            shutil.rmtree(work, ignore_errors=True)
+    print_report(s)
+    C.write_json(args.json, s)
+    return 0
 
 
 if __name__ == "__main__":

@@ -31,7 +31,6 @@ import os
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -560,15 +559,8 @@ def main(argv: list[str] | None = None) -> int:
         for v in args.envs:
             if C.PAPER_BATCH % (a * v):
                 p.error(f"2048 is not divisible by {a} actors x {v} envs")
-    work = Path(args.work_dir) if args.work_dir else Path(tempfile.mkdtemp(prefix="bench_scal-"))
-    work.mkdir(parents=True, exist_ok=True)
-    try:
+    with C.work_dir(args.work_dir, "bench_scal-") as work:
         s = summarise(benchmark(args, work), args)
-    finally:
-        if not args.work_dir:
-            import shutil
-
-            shutil.rmtree(work, ignore_errors=True)
     print_report(s)
     if args.png:
         plot(s, Path(args.png))

@@ -176,9 +176,10 @@ def rllib_worker(steps: int, seed: int, out: str) -> None:
     from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
 
     t_setup = time.time()
+    ray_tmp = tempfile.mkdtemp(prefix="rllib-bench-", dir=os.environ.get("RAY_TMPDIR"))
     ray.init(
         address="local",  # its own runtime: never a cluster another user's `ray start` runs
-        _temp_dir=tempfile.mkdtemp(prefix="rllib-bench-", dir=os.environ.get("RAY_TMPDIR")),
+        _temp_dir=ray_tmp,
         num_cpus=C.CORES,
         include_dashboard=False,
         logging_level=logging.WARNING,
@@ -233,6 +234,7 @@ def rllib_worker(steps: int, seed: int, out: str) -> None:
         cum.append(int(lifetime))
     algo.stop()
     ray.shutdown()
+    shutil.rmtree(ray_tmp, ignore_errors=True)
     res = {
         "t_import": t_import,
         "t_setup": t_setup,
@@ -962,9 +964,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--modes: sync and/or async")
     if args.repeats < 1 or args.steps < (args.warmup + 2) * C.PAPER_BATCH:
         p.error("need --repeats >= 1 and --steps >= (warmup + 2) x 2048")
-    work = Path(args.work_dir) if args.work_dir else Path(tempfile.mkdtemp(prefix="bench_train-"))
-    work.mkdir(parents=True, exist_ok=True)
-    try:
+    with C.work_dir(args.work_dir, "bench_train-") as work:
         if args.profile:
             res = profile(args, work)
             C.write_json(args.json, res)
@@ -977,9 +977,6 @@ def main(argv: list[str] | None = None) -> int:
         print_report(s)
         C.write_json(args.json, s)
         return 0
-    finally:
-        if not args.work_dir:
-            shutil.rmtree(work, ignore_errors=True)
 
 
 if __name__ == "__main__":
