@@ -590,11 +590,11 @@ def time_env_step_pair(env_id: str = "Hopper-v5", seconds: float = 2.0) -> float
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
-    n = len(os.sched_getaffinity(0))
-    barrier, out = ctx.Barrier(n), ctx.Queue()
+    cores = sorted(os.sched_getaffinity(0))
+    barrier, out = ctx.Barrier(len(cores)), ctx.Queue()
     procs = [
         ctx.Process(target=_pair_worker, args=(core, env_id, seconds, barrier, out))
-        for core in sorted(os.sched_getaffinity(0))
+        for core in cores
     ]
     for p in procs:
         p.start()
